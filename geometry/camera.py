@@ -1,0 +1,222 @@
+"""Pinhole camera model, intrinsics bookkeeping and SE(3) helpers.
+
+Conventions (DESIGN.md): K is ``B,3,3`` in pixels of the tensor it goes with; poses are ``B,4,4`` and the
+name says the direction (``src_from_tgt`` maps points in the target camera to the source camera).
+Pixel centres sit at integer coordinates (pixel (0, 0) is the centre of the top-left pixel), which is
+what ``align_corners=True`` sampling assumes.
+"""
+
+from __future__ import annotations
+
+import os
+
+import kornia
+import numpy as np
+import torch
+
+__all__ = [
+    "scale_intrinsics",
+    "resize_intrinsics",
+    "crop_intrinsics",
+    "pixel_grid",
+    "backproject",
+    "project",
+    "transform_points",
+    "axis_angle_to_matrix",
+    "matrix_to_axis_angle",
+    "pose_from_axis_angle",
+    "orthonormalize",
+    "inverse_se3",
+    "compose",
+    "quaternion_to_matrix",
+    "matrix_to_quaternion",
+    "read_tum",
+    "write_tum",
+]
+
+
+def _check_k(K: torch.Tensor) -> None:
+    if K.ndim != 3 or K.shape[-2:] != (3, 3):
+        raise ValueError(f"K must be B,3,3, got {tuple(K.shape)}")
+
+
+def _check_pose(T: torch.Tensor) -> None:
+    if T.ndim != 3 or T.shape[-2:] != (4, 4):
+        raise ValueError(f"pose must be B,4,4, got {tuple(T.shape)}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Intrinsics
+# ----------------------------------------------------------------------------------------------------------
+def scale_intrinsics(K, sx: float, sy: float):
+    """Scale K (``...,3,3``, torch or numpy) for an image resized by factors ``sx`` (width) and ``sy``.
+
+    With pixel centres at integer coordinates a resize by s maps x to (x + 0.5) * s - 0.5, so the principal
+    point moves by the half-pixel shift as well as by the factor.
+    """
+    K2 = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.float64, copy=True)
+    K2[..., 0, 0] = K[..., 0, 0] * sx
+    K2[..., 0, 1] = K[..., 0, 1] * sx
+    K2[..., 1, 1] = K[..., 1, 1] * sy
+    K2[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K2[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K2
+
+
+def resize_intrinsics(K, src_hw: tuple[int, int], dst_hw: tuple[int, int]):
+    """K for an image resized from ``src_hw`` = (H, W) to ``dst_hw`` (torch or numpy, ``...,3,3``)."""
+    return scale_intrinsics(K, dst_hw[1] / src_hw[1], dst_hw[0] / src_hw[0])
+
+
+def crop_intrinsics(K, x0: float, y0: float):
+    """K for a crop whose top-left pixel is (x0, y0) of the original image."""
+    K2 = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.float64, copy=True)
+    K2[..., 0, 2] = K[..., 0, 2] - x0
+    K2[..., 1, 2] = K[..., 1, 2] - y0
+    return K2
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Projection
+# ----------------------------------------------------------------------------------------------------------
+def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Pixel coordinates ``H,W,2`` (x, y) of pixel centres."""
+    return kornia.utils.create_meshgrid(height, width, normalized_coordinates=False, device=device, dtype=dtype)[0]
+
+
+def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Back-project a depth map ``B,1,H,W`` with K ``B,3,3`` to camera points ``B,3,H,W`` (z = depth)."""
+    if depth.ndim != 4 or depth.shape[1] != 1:
+        raise ValueError(f"depth must be B,1,H,W, got {tuple(depth.shape)}")
+    _check_k(K)
+    return kornia.geometry.depth.depth_to_3d_v2(depth[:, 0], K.to(depth.dtype)).permute(0, 3, 1, 2)
+
+
+def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project camera points ``B,3,N`` with K ``B,3,3``; returns pixels ``B,N,2`` and z ``B,N``.
+
+    Points at or behind the camera are divided by ``eps`` instead of z, so callers must use z to mask them.
+    """
+    _check_k(K)
+    if points.ndim != 3 or points.shape[1] != 3:
+        raise ValueError(f"points must be B,3,N, got {tuple(points.shape)}")
+    cam = K.to(points.dtype) @ points
+    z = cam[:, 2]
+    xy = cam[:, :2] / z.clamp(min=eps).unsqueeze(1)
+    return xy.transpose(1, 2), z
+
+
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply ``B,4,4`` transforms to points ``B,3,N``."""
+    _check_pose(T)
+    return T[:, :3, :3] @ points + T[:, :3, 3:]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# SE(3)
+# ----------------------------------------------------------------------------------------------------------
+def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: axis-angle ``B,3`` -> rotation ``B,3,3`` (exact and differentiable near zero)."""
+    return kornia.geometry.conversions.axis_angle_to_rotation_matrix(axis_angle)
+
+
+def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
+    """Rotation ``B,3,3`` -> axis-angle ``B,3`` (the matrix is re-orthonormalised first)."""
+    return kornia.geometry.conversions.rotation_matrix_to_axis_angle(orthonormalize(R))
+
+
+def pose_from_axis_angle(axis_angle: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """``B,3`` rotation vector and ``B,3`` translation -> ``B,4,4`` rigid transform."""
+    B = axis_angle.shape[0]
+    T = torch.eye(4, dtype=axis_angle.dtype, device=axis_angle.device).repeat(B, 1, 1)
+    T[:, :3, :3] = axis_angle_to_matrix(axis_angle)
+    T[:, :3, 3] = translation
+    return T
+
+
+def orthonormalize(R: torch.Tensor) -> torch.Tensor:
+    """Nearest rotation (SVD, det +1) to each ``...,3,3`` matrix; removes drift from chained products."""
+    U, _, Vh = torch.linalg.svd(R)
+    d = torch.sign(torch.linalg.det(U @ Vh))
+    D = torch.ones(R.shape[:-1], dtype=R.dtype, device=R.device)
+    D[..., -1] = d
+    return U @ torch.diag_embed(D) @ Vh
+
+
+def inverse_se3(T: torch.Tensor) -> torch.Tensor:
+    """Inverse of rigid transforms ``...,4,4`` using R^T (exact, unlike a general inverse)."""
+    R = T[..., :3, :3]
+    t = T[..., :3, 3:]
+    Rt = R.transpose(-1, -2)
+    out = torch.zeros_like(T)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3:] = -Rt @ t
+    out[..., 3, 3] = 1
+    return out
+
+
+def compose(a_from_b: torch.Tensor, b_from_c: torch.Tensor) -> torch.Tensor:
+    """``a_from_c = a_from_b @ b_from_c`` for ``...,4,4`` transforms."""
+    return a_from_b @ b_from_c
+
+
+def quaternion_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``N,4`` in (x, y, z, w) order (TUM, ROS) -> rotations ``N,3,3``."""
+    q = torch.as_tensor(np.asarray(q_xyzw, dtype=np.float64)).reshape(-1, 4)
+    q = q / q.norm(dim=1, keepdim=True)
+    wxyz = kornia.geometry.quaternion.Quaternion(q[:, [3, 0, 1, 2]])
+    return wxyz.matrix().numpy()
+
+
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Rotations ``N,3,3`` -> unit quaternions ``N,4`` (x, y, z, w) with w >= 0."""
+    Rt = orthonormalize(torch.as_tensor(np.asarray(R, dtype=np.float64)).reshape(-1, 3, 3))
+    wxyz = kornia.geometry.conversions.rotation_matrix_to_quaternion(Rt).numpy()
+    wxyz = wxyz * np.where(wxyz[:, :1] < 0, -1.0, 1.0)
+    return wxyz[:, [1, 2, 3, 0]]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# TUM trajectory files: "t tx ty tz qx qy qz qw", world_from_camera
+# ----------------------------------------------------------------------------------------------------------
+def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory; returns timestamps ``N`` and world_from_camera ``N,4,4`` (float64).
+
+    Raises ValueError naming the file and line when a line does not have 8 numbers.
+    """
+    stamps, rows = [], []
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            parts = line.replace(",", " ").split()
+            try:
+                vals = [float(p) for p in parts]
+            except ValueError:
+                raise ValueError(f"{path}:{lineno}: not numbers: {line!r}") from None
+            if len(vals) != 8:
+                raise ValueError(f"{path}:{lineno}: expected 8 values 't tx ty tz qx qy qz qw', got {len(vals)}")
+            stamps.append(vals[0])
+            rows.append(vals[1:])
+    if not rows:
+        return np.zeros(0), np.zeros((0, 4, 4))
+    arr = np.array(rows)
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    T[:, :3, :3] = quaternion_to_matrix(arr[:, 3:])
+    T[:, :3, 3] = arr[:, :3]
+    return np.array(stamps), T
+
+
+def write_tum(path: str | os.PathLike, world_from_camera: np.ndarray, stamps=None) -> None:
+    """Write ``N,4,4`` world_from_camera poses as a TUM trajectory (atomically)."""
+    T = np.asarray(world_from_camera, dtype=np.float64).reshape(-1, 4, 4)
+    stamps = np.arange(len(T), dtype=np.float64) if stamps is None else np.asarray(stamps, dtype=np.float64)
+    q = matrix_to_quaternion(T[:, :3, :3]) if len(T) else np.zeros((0, 4))
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        f.write("# timestamp tx ty tz qx qy qz qw (world_from_camera)\n")
+        for s, Ti, qi in zip(stamps, T, q):
+            t = Ti[:3, 3]
+            f.write(f"{s:.6f} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {qi[0]:.9g} {qi[1]:.9g} {qi[2]:.9g} {qi[3]:.9g}\n")
+    os.replace(tmp, path)

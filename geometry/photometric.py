@@ -1,0 +1,66 @@
+"""SSIM, the SSIM + L1 photometric error, and edge-aware smoothness.
+
+One SSIM for the whole project: a 3x3 box window with reflection padding, C1 = 0.01^2, C2 = 0.03^2 (as in
+Monodepth2, ManyDepth and AF-SfMLearner, so numbers stay comparable with the anchors). Away from the
+border it equals scikit-image's ``structural_similarity(win_size=3, gaussian_weights=False,
+use_sample_covariance=False, data_range=1)``; a test checks that.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["ssim", "photometric_error", "edge_aware_smoothness", "SSIM"]
+
+C1 = 0.01**2
+C2 = 0.03**2
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor, window: int = 3) -> torch.Tensor:
+    """Per-pixel SSIM ``B,C,H,W`` (in [-1, 1]) of two images ``B,C,H,W`` with values in [0, 1]."""
+    if x.shape != y.shape or x.ndim != 4:
+        raise ValueError(f"ssim needs two B,C,H,W tensors of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
+    pad = window // 2
+    x = F.pad(x, (pad,) * 4, mode="reflect")
+    y = F.pad(y, (pad,) * 4, mode="reflect")
+    mu_x = F.avg_pool2d(x, window, 1)
+    mu_y = F.avg_pool2d(y, window, 1)
+    sigma_x = F.avg_pool2d(x * x, window, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y * y, window, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, window, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + C1) * (2 * sigma_xy + C2)
+    den = (mu_x**2 + mu_y**2 + C1) * (sigma_x + sigma_y + C2)
+    return num / den
+
+
+class SSIM(torch.nn.Module):
+    """Module wrapper of :func:`ssim`."""
+
+    def __init__(self, window: int = 3):
+        super().__init__()
+        self.window = window
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return ssim(x, y, self.window)
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """alpha * (1 - SSIM) / 2 + (1 - alpha) * |pred - target|, averaged over channels: ``B,1,H,W``."""
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    dssim = ((1 - ssim(pred, target)) / 2).clamp(0, 1).mean(1, keepdim=True)
+    return alpha * dssim + (1 - alpha) * l1
+
+
+def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Edge-aware smoothness (paper Eq. 12) of a disparity ``B,1,H,W`` weighted by image ``B,C,H,W``.
+
+    The disparity is divided by its per-image mean first (Monodepth2), so the loss cannot be lowered by
+    shrinking the scale. Returns a scalar.
+    """
+    disp = disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
+    grad_disp_x = (disp[:, :, :, :-1] - disp[:, :, :, 1:]).abs()
+    grad_disp_y = (disp[:, :, :-1, :] - disp[:, :, 1:, :]).abs()
+    grad_img_x = (image[:, :, :, :-1] - image[:, :, :, 1:]).abs().mean(1, keepdim=True)
+    grad_img_y = (image[:, :, :-1, :] - image[:, :, 1:, :]).abs().mean(1, keepdim=True)
+    return (grad_disp_x * torch.exp(-grad_img_x)).mean() + (grad_disp_y * torch.exp(-grad_img_y)).mean()

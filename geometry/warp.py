@@ -1,0 +1,132 @@
+"""Differentiable warping between views (Kornia / grid_sample, ``align_corners=True`` everywhere).
+
+``src_from_tgt`` (``B,4,4``) maps points in the target camera to the source camera; K (``B,3,3``) is in
+pixels of the tensors it goes with.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from geometry.camera import _check_k, _check_pose, pixel_grid
+
+__all__ = ["pixels_to_grid", "project_to_source", "warp_image", "plane_sweep_grid", "plane_sweep_warp"]
+
+_EPS = 1e-6
+
+
+def pixels_to_grid(pixels: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Pixel coordinates ``...,2`` (x, y) -> grid_sample coordinates in [-1, 1] for align_corners=True."""
+    scale = pixels.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
+    return pixels * scale - 1.0
+
+
+def _in_bounds(pixels: torch.Tensor, z: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    x, y = pixels[..., 0], pixels[..., 1]
+    return (z > _EPS) & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+
+
+def project_to_source(
+    tgt_depth: torch.Tensor, src_from_tgt: torch.Tensor, K: torch.Tensor, K_src: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each target pixel lands in the source image (paper Eq. 1).
+
+    Args: tgt_depth ``B,1,H,W``; src_from_tgt ``B,4,4``; K ``B,3,3`` (target; also source unless K_src).
+    Returns: source pixels ``B,H,W,2`` (x, y) and source-camera depth ``B,H,W``.
+    """
+    if tgt_depth.ndim != 4 or tgt_depth.shape[1] != 1:
+        raise ValueError(f"tgt_depth must be B,1,H,W, got {tuple(tgt_depth.shape)}")
+    _check_k(K)
+    _check_pose(src_from_tgt)
+    B, _, H, W = tgt_depth.shape
+    K = K.to(tgt_depth.dtype)
+    K_src = K if K_src is None else K_src.to(tgt_depth.dtype)
+    T = src_from_tgt.to(tgt_depth.dtype)
+    pix = pixel_grid(H, W, device=tgt_depth.device, dtype=tgt_depth.dtype).reshape(1, H * W, 2)
+    pix_h = torch.cat([pix, torch.ones_like(pix[..., :1])], -1).transpose(1, 2)  # 1,3,HW
+    rays = torch.linalg.solve(K, pix_h.expand(B, 3, H * W))  # B,3,HW
+    pts = rays * tgt_depth.reshape(B, 1, H * W)
+    cam = K_src @ (T[:, :3, :3] @ pts + T[:, :3, 3:])
+    z = cam[:, 2]
+    xy = cam[:, :2] / z.clamp(min=_EPS).unsqueeze(1)
+    return xy.transpose(1, 2).reshape(B, H, W, 2), z.reshape(B, H, W)
+
+
+def warp_image(
+    src_image: torch.Tensor,
+    tgt_depth: torch.Tensor,
+    src_from_tgt: torch.Tensor,
+    K: torch.Tensor,
+    padding_mode: str = "border",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Synthesise the target view from a source image (paper Eq. 2).
+
+    Args: src_image ``B,C,Hs,Ws``; tgt_depth ``B,1,H,W``; src_from_tgt ``B,4,4``; K ``B,3,3`` in pixels of
+    the target tensor (the source image must have the same size).
+    Returns: warped ``B,C,H,W`` and validity mask ``B,1,H,W`` (float 0/1: in front of the source camera and
+    inside its image).
+    """
+    if src_image.shape[-2:] != tgt_depth.shape[-2:]:
+        raise ValueError(f"src_image {tuple(src_image.shape)} and tgt_depth {tuple(tgt_depth.shape)} differ in size")
+    H, W = tgt_depth.shape[-2:]
+    pix, z = project_to_source(tgt_depth, src_from_tgt, K)
+    grid = pixels_to_grid(pix, H, W).to(src_image.dtype)
+    warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
+    valid = _in_bounds(pix, z, H, W).unsqueeze(1).to(src_image.dtype)
+    return warped, valid
+
+
+def plane_sweep_grid(
+    depth_planes: torch.Tensor, src_from_tgt: torch.Tensor, K: torch.Tensor, height: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sampling grids of fronto-parallel target planes in the source view.
+
+    A target pixel p on the plane z = d lands at K (R d K^-1 p + t) = d A p + K t in the source, so one
+    product per pixel serves every plane.
+    Args: depth_planes ``D`` or ``B,D``; src_from_tgt ``B,4,4``; K ``B,3,3`` at (height, width).
+    Returns: grid ``B,D,H,W,2`` in grid_sample coordinates and validity ``B,D,H,W`` (bool).
+    """
+    _check_k(K)
+    _check_pose(src_from_tgt)
+    B = src_from_tgt.shape[0]
+    dtype = src_from_tgt.dtype if src_from_tgt.is_floating_point() else torch.float32
+    planes = depth_planes.to(dtype)
+    if planes.ndim == 1:
+        planes = planes.unsqueeze(0).expand(B, -1)
+    if planes.ndim != 2 or planes.shape[0] != B:
+        raise ValueError(f"depth_planes must be D or B,D with B={B}, got {tuple(depth_planes.shape)}")
+    D = planes.shape[1]
+    K = K.to(dtype)
+    R = src_from_tgt[:, :3, :3].to(dtype)
+    t = src_from_tgt[:, :3, 3:].to(dtype)
+    pix = pixel_grid(height, width, device=K.device, dtype=dtype).reshape(1, -1, 2)
+    pix_h = torch.cat([pix, torch.ones_like(pix[..., :1])], -1).transpose(1, 2)  # 1,3,HW
+    A = K @ R @ torch.linalg.inv(K)  # B,3,3
+    Ap = (A @ pix_h).unsqueeze(1)  # B,1,3,HW
+    Kt = (K @ t).unsqueeze(1)  # B,1,3,1
+    cam = planes.reshape(B, D, 1, 1) * Ap + Kt  # B,D,3,HW
+    z = cam[:, :, 2]
+    xy = cam[:, :, :2] / z.clamp(min=_EPS).unsqueeze(2)
+    pix_src = xy.transpose(2, 3).reshape(B, D, height, width, 2)
+    valid = _in_bounds(pix_src, z.reshape(B, D, height, width), height, width)
+    return pixels_to_grid(pix_src, height, width), valid
+
+
+def plane_sweep_warp(
+    src_feat: torch.Tensor, depth_planes: torch.Tensor, src_from_tgt: torch.Tensor, K: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp a source feature map onto every depth plane of the target in one batched grid_sample.
+
+    Args: src_feat ``B,C,H,W``; depth_planes ``D`` or ``B,D``; src_from_tgt ``B,4,4``; K ``B,3,3`` at H,W.
+    Returns: warped ``B,D,C,H,W`` and validity ``B,D,1,H,W`` (float 0/1).
+    """
+    B, C, H, W = src_feat.shape
+    grid, valid = plane_sweep_grid(depth_planes, src_from_tgt, K, H, W)
+    D = grid.shape[1]
+    sampled = F.grid_sample(
+        src_feat, grid.reshape(B, D * H, W, 2).to(src_feat.dtype), mode="bilinear", padding_mode="zeros",
+        align_corners=True,
+    )  # B,C,D*H,W
+    warped = sampled.reshape(B, C, D, H, W).permute(0, 2, 1, 3, 4)
+    return warped, valid.unsqueeze(2).to(src_feat.dtype)
