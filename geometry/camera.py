@@ -81,7 +81,9 @@ def crop_intrinsics(K, x0: float, y0: float):
 # ----------------------------------------------------------------------------------------------------------
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """Pixel coordinates ``H,W,2`` (x, y) of pixel centres."""
-    return kornia.utils.create_meshgrid(height, width, normalized_coordinates=False, device=device, dtype=dtype)[0]
+    return kornia.geometry.create_meshgrid(
+        height, width, normalized_coordinates=False, device=device, dtype=dtype
+    )[0]
 
 
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -196,7 +198,9 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             except ValueError:
                 raise ValueError(f"{path}:{lineno}: not numbers: {line!r}") from None
             if len(vals) != 8:
-                raise ValueError(f"{path}:{lineno}: expected 8 values 't tx ty tz qx qy qz qw', got {len(vals)}")
+                raise ValueError(
+                    f"{path}:{lineno}: expected 8 values 't tx ty tz qx qy qz qw', got {len(vals)}"
+                )
             stamps.append(vals[0])
             rows.append(vals[1:])
     if not rows:
@@ -218,5 +222,7 @@ def write_tum(path: str | os.PathLike, world_from_camera: np.ndarray, stamps=Non
         f.write("# timestamp tx ty tz qx qy qz qw (world_from_camera)\n")
         for s, Ti, qi in zip(stamps, T, q):
             t = Ti[:3, 3]
-            f.write(f"{s:.6f} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {qi[0]:.9g} {qi[1]:.9g} {qi[2]:.9g} {qi[3]:.9g}\n")
+            f.write(
+                f"{s:.6f} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {qi[0]:.9g} {qi[1]:.9g} {qi[2]:.9g} {qi[3]:.9g}\n"
+            )
     os.replace(tmp, path)

@@ -20,7 +20,9 @@ C2 = 0.03**2
 def ssim(x: torch.Tensor, y: torch.Tensor, window: int = 3) -> torch.Tensor:
     """Per-pixel SSIM ``B,C,H,W`` (in [-1, 1]) of two images ``B,C,H,W`` with values in [0, 1]."""
     if x.shape != y.shape or x.ndim != 4:
-        raise ValueError(f"ssim needs two B,C,H,W tensors of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
+        raise ValueError(
+            f"ssim needs two B,C,H,W tensors of one shape, got {tuple(x.shape)}, {tuple(y.shape)}"
+        )
     pad = window // 2
     x = F.pad(x, (pad,) * 4, mode="reflect")
     y = F.pad(y, (pad,) * 4, mode="reflect")

@@ -23,8 +23,10 @@ def pixels_to_grid(pixels: torch.Tensor, height: int, width: int) -> torch.Tenso
 
 
 def _in_bounds(pixels: torch.Tensor, z: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    # A small tolerance keeps border pixels valid despite round-off in K^-1 (a pixel at x = -1e-6 is inside).
     x, y = pixels[..., 0], pixels[..., 1]
-    return (z > _EPS) & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+    tol = 1e-3
+    return (z > _EPS) & (x >= -tol) & (x <= width - 1 + tol) & (y >= -tol) & (y <= height - 1 + tol)
 
 
 def project_to_source(
@@ -68,7 +70,9 @@ def warp_image(
     inside its image).
     """
     if src_image.shape[-2:] != tgt_depth.shape[-2:]:
-        raise ValueError(f"src_image {tuple(src_image.shape)} and tgt_depth {tuple(tgt_depth.shape)} differ in size")
+        raise ValueError(
+            f"src_image {tuple(src_image.shape)} and tgt_depth {tuple(tgt_depth.shape)} differ in size"
+        )
     H, W = tgt_depth.shape[-2:]
     pix, z = project_to_source(tgt_depth, src_from_tgt, K)
     grid = pixels_to_grid(pix, H, W).to(src_image.dtype)
@@ -125,7 +129,10 @@ def plane_sweep_warp(
     grid, valid = plane_sweep_grid(depth_planes, src_from_tgt, K, H, W)
     D = grid.shape[1]
     sampled = F.grid_sample(
-        src_feat, grid.reshape(B, D * H, W, 2).to(src_feat.dtype), mode="bilinear", padding_mode="zeros",
+        src_feat,
+        grid.reshape(B, D * H, W, 2).to(src_feat.dtype),
+        mode="bilinear",
+        padding_mode="zeros",
         align_corners=True,
     )  # B,C,D*H,W
     warped = sampled.reshape(B, C, D, H, W).permute(0, 2, 1, 3, 4)

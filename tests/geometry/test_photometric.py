@@ -1,0 +1,48 @@
+import numpy as np
+import pytest
+import torch
+from skimage.metrics import structural_similarity
+
+from geometry.photometric import edge_aware_smoothness, photometric_error, ssim
+
+
+def test_ssim_matches_scikit_image_away_from_border():
+    rng = np.random.default_rng(0)
+    a = rng.random((40, 50))
+    b = np.clip(a + 0.1 * rng.standard_normal(a.shape), 0, 1)
+    _, ref = structural_similarity(
+        a, b, win_size=3, gaussian_weights=False, use_sample_covariance=False, data_range=1.0, full=True
+    )
+    ours = ssim(torch.tensor(a)[None, None], torch.tensor(b)[None, None])[0, 0].numpy()
+    # Border pixels differ only by padding (reflect vs scikit-image's mirror); compare the interior.
+    assert np.allclose(ours[1:-1, 1:-1], ref[1:-1, 1:-1], atol=1e-6)
+
+
+def test_ssim_identical_is_one_and_shape_check():
+    x = torch.rand(2, 3, 10, 12)
+    assert torch.allclose(ssim(x, x), torch.ones_like(x), atol=1e-5)
+    with pytest.raises(ValueError):
+        ssim(x, x[:, :1])
+
+
+def test_photometric_error_hand_computation():
+    # Constant images: SSIM reduces to its luminance term; L1 is the offset.
+    x = torch.full((1, 3, 6, 6), 0.5, dtype=torch.float64)
+    y = torch.full((1, 3, 6, 6), 0.7, dtype=torch.float64)
+    s = (2 * 0.5 * 0.7 + 0.01**2) / (0.5**2 + 0.7**2 + 0.01**2)
+    expected = 0.85 * (1 - s) / 2 + 0.15 * 0.2
+    err = photometric_error(x, y)
+    assert err.shape == (1, 1, 6, 6)
+    assert torch.allclose(err, torch.full_like(err, expected), atol=1e-6)
+    assert photometric_error(x, x).abs().max() < 1e-6
+
+
+def test_smoothness_scale_invariant_and_edge_aware():
+    torch.manual_seed(0)
+    disp = torch.rand(1, 1, 16, 16)
+    flat = torch.zeros(1, 3, 16, 16)
+    assert torch.allclose(edge_aware_smoothness(disp, flat), edge_aware_smoothness(disp * 5, flat), atol=1e-5)
+    assert edge_aware_smoothness(torch.ones(1, 1, 16, 16), flat) == 0
+    # Strong image edges lower the penalty of the same disparity gradients.
+    edges = torch.rand(1, 3, 16, 16) * 5
+    assert edge_aware_smoothness(disp, edges) < edge_aware_smoothness(disp, flat)

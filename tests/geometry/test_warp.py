@@ -1,0 +1,100 @@
+import pytest
+import torch
+
+from geometry.camera import pose_from_axis_angle
+from geometry.warp import plane_sweep_grid, plane_sweep_warp, project_to_source, warp_image
+
+
+def _K(B=1, f=80.0, cx=31.5, cy=23.5):
+    return torch.tensor([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]]).expand(B, 3, 3).clone()
+
+
+def _translation(tx=0.0, ty=0.0, tz=0.0, B=1):
+    T = torch.eye(4).repeat(B, 1, 1)
+    T[:, :3, 3] = torch.tensor([tx, ty, tz])
+    return T
+
+
+@pytest.mark.parametrize("B", [1, 2, 3])
+def test_pure_translation_moves_pixels_by_known_amount(B):
+    # Camera shifted by tx mm, plane at depth d: every pixel moves f * tx / d to the left in the source.
+    H, W, f, d, tx = 48, 64, 80.0, 40.0, 2.0
+    depth = torch.full((B, 1, H, W), d)
+    pix, z = project_to_source(depth, _translation(tx, B=B), _K(B, f))
+    shift = f * tx / d  # 4 pixels
+    assert torch.allclose(pix[..., 0] - torch.arange(W).float(), torch.full((B, H, W), shift), atol=1e-4)
+    assert torch.allclose(z, torch.full_like(z, d))
+    # An integer shift makes the warp an exact copy of shifted columns.
+    src = torch.rand(B, 3, H, W)
+    warped, valid = warp_image(src, depth, _translation(tx, B=B), _K(B, f))
+    s = int(shift)
+    assert torch.allclose(warped[..., : W - s], src[..., s:], atol=1e-5)
+    assert valid[..., : W - s].all() and not valid[..., W - s :].any()
+
+
+def test_warp_matches_hand_projection_with_rotation():
+    torch.manual_seed(0)
+    H, W = 24, 32
+    K = _K(1, 50.0, 15.5, 11.5)
+    T = pose_from_axis_angle(torch.tensor([[0.05, -0.1, 0.02]]), torch.tensor([[1.0, -2.0, 3.0]]))
+    depth = torch.rand(1, 1, H, W) * 50 + 20
+    pix, _ = project_to_source(depth, T, K)
+    v, u = 7, 19
+    p = torch.tensor([u, v, 1.0])
+    X = depth[0, 0, v, u] * torch.linalg.inv(K[0]) @ p
+    Xs = T[0, :3, :3] @ X + T[0, :3, 3]
+    q = K[0] @ Xs
+    assert torch.allclose(pix[0, v, u], q[:2] / q[2], atol=1e-4)
+
+
+def test_points_behind_camera_are_invalid():
+    depth = torch.full((1, 1, 8, 8), 5.0)
+    _, valid = warp_image(torch.rand(1, 1, 8, 8), depth, _translation(tz=-10.0), _K(1, 10.0, 3.5, 3.5))
+    assert not valid.any()
+
+
+def test_warp_gradients_reach_depth_and_pose():
+    torch.manual_seed(0)
+    H, W = 12, 16
+    src = torch.rand(1, 3, H, W, dtype=torch.float64)
+    depth = (torch.rand(1, 1, H, W, dtype=torch.float64) * 10 + 20).requires_grad_()
+    aa = torch.tensor([[0.01, 0.02, 0.0]], dtype=torch.float64, requires_grad=True)
+    t = torch.tensor([[0.5, 0.2, 0.1]], dtype=torch.float64, requires_grad=True)
+    warped, _ = warp_image(src, depth, pose_from_axis_angle(aa, t), _K(1, 20.0, 7.5, 5.5).double())
+    warped.sum().backward()
+    assert depth.grad.abs().sum() > 0 and aa.grad.abs().sum() > 0 and t.grad.abs().sum() > 0
+
+
+def test_warp_gradcheck_small_double():
+    torch.manual_seed(0)
+    src = torch.rand(1, 1, 5, 6, dtype=torch.float64)
+    K = _K(1, 6.0, 2.5, 2.0).double()
+    T = pose_from_axis_angle(torch.tensor([[0.01, 0.0, 0.02]]), torch.tensor([[0.3, 0.1, 0.0]])).double()
+    depth = (torch.rand(1, 1, 5, 6, dtype=torch.float64) + 9.3).requires_grad_()
+    assert torch.autograd.gradcheck(lambda d: warp_image(src, d, T, K)[0], (depth,), atol=1e-6)
+
+
+def test_plane_sweep_agrees_with_per_plane_warp():
+    torch.manual_seed(0)
+    B, C, H, W = 2, 4, 12, 16
+    feat = torch.rand(B, C, H, W)
+    K = _K(B, 20.0, 7.5, 5.5)
+    T = pose_from_axis_angle(torch.randn(B, 3) * 0.05, torch.randn(B, 3))
+    planes = torch.linspace(10, 60, 5)
+    warped, valid = plane_sweep_warp(feat, planes, T, K)
+    assert warped.shape == (B, 5, C, H, W) and valid.shape == (B, 5, 1, H, W)
+    for i, d in enumerate(planes):
+        w_i, v_i = warp_image(feat, torch.full((B, 1, H, W), float(d)), T, K, padding_mode="zeros")
+        assert torch.allclose(warped[:, i], w_i, atol=1e-5)
+        assert torch.equal(valid[:, i], v_i)
+
+
+def test_plane_sweep_grid_per_batch_planes_and_shape_errors():
+    K = _K(2)
+    T = _translation(1.0, B=2)
+    grid, valid = plane_sweep_grid(torch.tensor([[10.0, 20.0], [30.0, 40.0]]), T, K, 48, 64)
+    assert grid.shape == (2, 2, 48, 64, 2) and valid.dtype == torch.bool
+    with pytest.raises(ValueError, match="depth_planes"):
+        plane_sweep_grid(torch.ones(3, 2), T, K, 48, 64)
+    with pytest.raises(ValueError, match="B,3,3"):
+        warp_image(torch.rand(1, 3, 4, 4), torch.ones(1, 1, 4, 4), _translation(), torch.eye(3))
