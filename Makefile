@@ -1,0 +1,39 @@
+# Everything runs inside .venv, created on first use, so a fresh machine needs only Python 3.10+ and make.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+# Test workers: pytest-xdist processes (the build machine has 2 cores).
+JOBS   ?= 2
+DEMO_OUT ?= demo_out
+
+.PHONY: install demo test lint format bench clean
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+## make demo: the main job on the embedded default data (a synthetic endoscopy sequence)
+demo: $(STAMP)
+	$(BIN)/python -m hybrid.demo --out $(DEMO_OUT)
+
+## make test: the whole test suite (notebooks included)
+test: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check geometry learning hybrid tests benchmarks scripts
+	$(BIN)/ruff format --check geometry learning hybrid tests benchmarks scripts
+
+format: $(STAMP)
+	$(BIN)/ruff format geometry learning hybrid tests benchmarks scripts
+
+bench: $(STAMP)
+	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache

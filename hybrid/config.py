@@ -1,0 +1,307 @@
+"""One configuration object per run: every loss weight and hyper-parameter visible in one place.
+
+A run's config is a preset (``paper``, ``cpu``, ``smoke``), overlaid by an optional TOML file, overlaid by
+``--set section.key=value`` overrides; the resolved config is saved in the run directory as ``config.toml``
+(and inside every checkpoint). Unknown keys are errors, never silently ignored.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ModelConfig",
+    "LossConfig",
+    "AblationConfig",
+    "DataConfig",
+    "OptimConfig",
+    "TeacherConfig",
+    "TrainConfig",
+    "ConfigError",
+    "PRESETS",
+    "make_config",
+    "apply_overrides",
+    "config_to_dict",
+    "config_from_dict",
+    "to_toml",
+]
+
+
+class ConfigError(ValueError):
+    """A config file or override that does not fit the config schema."""
+
+
+@dataclass
+class ModelConfig:
+    num_bins: int = 96  # cost-volume depth planes
+    bin_spacing: str = "linear"  # "linear" or "inverse"
+    d_min_init: float = 10.0  # mm: start of the learned cost-volume range (dataset's plausible range)
+    d_max_init: float = 150.0
+    min_depth: float = 0.5  # mm: fixed disparity -> depth conversion range of the decoder output
+    max_depth: float = 300.0
+    range_momentum: float = 0.99  # EMA of the learned range
+    pretrained_path: str = ""  # local torchvision ResNet-18 .pth ("" = random init; the paper used ImageNet)
+    num_keypoints: int = 1024  # DSO keypoints per image for the patch loss
+    patch_stride: int = 2  # fixed 3x3 pattern stride
+    correlation_window: int = 9  # self-correlation window of the offset generator
+    cost_volume_chunk: int = 8  # depth planes per chunk when building the cost volume
+    translation_scale: float = 1.0  # PoseNet translation output scale
+
+
+@dataclass
+class LossConfig:
+    patch: float = 1.0  # lambda_1: (learnable) patch photometric loss
+    cross_teaching: float = 0.02  # lambda_2
+    self_teaching: float = 0.002  # lambda_3
+    smoothness: float = 1e-4  # lambda_4: edge-aware smoothness on mean-normalised inverse depth
+    ssim_alpha: float = 0.85
+
+
+@dataclass
+class AblationConfig:
+    """Rows of paper Tables 3 and 5: each switch is one option."""
+
+    cost_volume: bool = True  # CV
+    patch: str = "learnable"  # "pixel" (per-pixel photometric), "fixed" (PM, 3x3 stride 2), "learnable" (LPM)
+    cross_teaching: bool = True  # CT
+    self_teaching: bool = True  # ST
+
+
+@dataclass
+class DataConfig:
+    width: int = 320
+    height: int = 256
+    num_lookup: int = 1  # source frames in the cost volume during training (t-1, ...)
+    static_prob: float = 0.25  # ManyDepth: lookup frames replaced by the target (static camera)
+    zero_cv_prob: float = 0.25  # ManyDepth: cost volume zeroed
+    color_aug: bool = True
+    # Synthetic training data generated on the fly when --data names "synthetic[:scene]" (see hybrid.train).
+    synth_frames: int = 40
+    synth_sequences: int = 4
+    num_workers: int = 0
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.99)
+    weight_decay: float = 0.0
+    batch_size: int = 12
+    epochs: int = 20
+    max_steps: int = 0  # > 0 caps the run (CPU presets)
+    lr_step_epochs: int = 10  # lr x lr_gamma after this many epochs
+    lr_gamma: float = 0.1
+    grad_clip: float = 0.0
+
+
+@dataclass
+class TeacherConfig:
+    """The AF-SfMLearner-style single-frame teacher's own schedule: flow first, then depth/pose/appearance."""
+
+    flow_epochs: int = 10
+    depth_epochs: int = 20
+    flow_max_steps: int = 0
+    depth_max_steps: int = 0
+    lr: float = 1e-4
+    batch_size: int = 12
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "paper"
+    seed: int = 0
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    ablation: AblationConfig = field(default_factory=AblationConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    log_every: int = 50
+    image_log_every: int = 500
+    checkpoint_every: int = 1000
+    keep_last: int = 3
+
+
+def _paper() -> TrainConfig:
+    return TrainConfig(preset="paper")
+
+
+def _cpu() -> TrainConfig:
+    # Small enough to learn something real in under an hour on 2 cores: 160x128, batch 4, a few thousand steps.
+    cfg = TrainConfig(preset="cpu")
+    cfg.data = DataConfig(width=160, height=128, synth_frames=60, synth_sequences=6)
+    cfg.model = ModelConfig(num_bins=48, num_keypoints=512)
+    cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1500, lr_step_epochs=1000)
+    cfg.teacher = TeacherConfig(flow_max_steps=200, depth_max_steps=600, lr=2e-4, batch_size=4)
+    cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 20, 200, 250
+    return cfg
+
+
+def _smoke() -> TrainConfig:
+    # Under a minute: tiny images, few bins, a handful of steps. For tests, not for results.
+    cfg = TrainConfig(preset="smoke")
+    cfg.data = DataConfig(width=64, height=64, synth_frames=8, synth_sequences=1)
+    cfg.model = ModelConfig(num_bins=16, num_keypoints=64)
+    cfg.optim = OptimConfig(lr=1e-3, batch_size=2, epochs=1000, max_steps=10, lr_step_epochs=1000)
+    cfg.teacher = TeacherConfig(flow_max_steps=3, depth_max_steps=3, lr=1e-3, batch_size=2)
+    cfg.log_every, cfg.image_log_every, cfg.checkpoint_every, cfg.keep_last = 1, 5, 5, 2
+    return cfg
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "smoke": _smoke}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# dict <-> dataclass, overlays
+# ----------------------------------------------------------------------------------------------------------
+def config_to_dict(cfg: Any) -> dict:
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = (
+            config_to_dict(v) if dataclasses.is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
+        )
+    return out
+
+
+def _coerce(value: Any, current: Any, where: str) -> Any:
+    """Convert ``value`` to the type of the field's current value, or raise ConfigError."""
+    if isinstance(current, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{where}: expected true/false, got {value!r}")
+    if isinstance(current, int) and not isinstance(current, bool):
+        try:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return int(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}") from None
+    if isinstance(current, float):
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if isinstance(current, tuple):
+        if isinstance(value, str):
+            try:
+                value = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                raise ConfigError(f"{where}: expected a list like (0.9, 0.99), got {value!r}") from None
+        if not isinstance(value, list | tuple) or len(value) != len(current):
+            raise ConfigError(f"{where}: expected {len(current)} values, got {value!r}")
+        return tuple(_coerce(v, c, where) for v, c in zip(value, current))
+    if isinstance(current, str):
+        return str(value)
+    return value
+
+
+def _overlay(cfg: Any, data: dict, prefix: str, source: str) -> None:
+    names = {f.name for f in dataclasses.fields(cfg)}
+    for key, value in data.items():
+        where = f"{source}: {prefix}{key}"
+        if key not in names:
+            raise ConfigError(f"{where}: no such config key (known: {', '.join(sorted(names))})")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: is a section, expected a table")
+            _overlay(current, value, f"{prefix}{key}.", source)
+        else:
+            setattr(cfg, key, _coerce(value, current, where))
+
+
+def config_from_dict(data: dict, source: str = "config") -> TrainConfig:
+    """A TrainConfig from a (possibly partial) dict: the named preset overlaid by the rest."""
+    preset = data.get("preset", "paper")
+    if preset not in PRESETS:
+        raise ConfigError(f"{source}: unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    cfg = PRESETS[preset]()
+    _overlay(cfg, data, "", source)
+    _validate(cfg, source)
+    return cfg
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """Apply ``section.key=value`` strings (the command line's ``--set``)."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key=value, e.g. loss.smoothness=0.001")
+        key, value = item.split("=", 1)
+        parts = key.strip().split(".")
+        nested: dict = {}
+        node = nested
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value.strip()
+        _overlay(cfg, nested, "", "--set")
+    _validate(cfg, "--set")
+    return cfg
+
+
+def make_config(
+    preset: str = "paper", config_file: str | os.PathLike | None = None, overrides=()
+) -> TrainConfig:
+    """Preset, then the TOML file, then the overrides."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    cfg = PRESETS[preset]()
+    if config_file:
+        path = Path(config_file)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: not valid TOML: {e}") from None
+        data.pop("preset", None)  # the command line's preset wins; the file overlays it
+        _overlay(cfg, data, "", str(path))
+    apply_overrides(cfg, list(overrides))
+    _validate(cfg, str(config_file or "config"))
+    return cfg
+
+
+def _validate(cfg: TrainConfig, source: str) -> None:
+    if cfg.model.bin_spacing not in ("linear", "inverse"):
+        raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
+    if cfg.ablation.patch not in ("pixel", "fixed", "learnable"):
+        raise ConfigError(f"{source}: ablation.patch must be 'pixel', 'fixed' or 'learnable'")
+    if not 0 < cfg.model.d_min_init < cfg.model.d_max_init:
+        raise ConfigError(f"{source}: need 0 < model.d_min_init < model.d_max_init")
+    if not 0 < cfg.model.min_depth < cfg.model.max_depth:
+        raise ConfigError(f"{source}: need 0 < model.min_depth < model.max_depth")
+    if cfg.data.width % 32 or cfg.data.height % 32:
+        raise ConfigError(f"{source}: data.width and data.height must be multiples of 32")
+    if cfg.optim.batch_size < 1:
+        raise ConfigError(f"{source}: optim.batch_size must be >= 1")
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    s = str(v).replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{s}"'
+
+
+def to_toml(cfg: TrainConfig) -> str:
+    """The resolved config as TOML (``tomllib`` reads it back to the same config)."""
+    d = config_to_dict(cfg)
+    top = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    sections = [
+        f"\n[{k}]\n" + "\n".join(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
+        for k, v in d.items()
+        if isinstance(v, dict)
+    ]
+    return "\n".join(top) + "\n" + "\n".join(sections) + "\n"
