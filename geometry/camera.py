@@ -223,6 +223,6 @@ def write_tum(path: str | os.PathLike, world_from_camera: np.ndarray, stamps=Non
         for s, Ti, qi in zip(stamps, T, q):
             t = Ti[:3, 3]
             f.write(
-                f"{s:.6f} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {qi[0]:.9g} {qi[1]:.9g} {qi[2]:.9g} {qi[3]:.9g}\n"
+                f"{s:.6f} {t[0]:.17g} {t[1]:.17g} {t[2]:.17g} {qi[0]:.17g} {qi[1]:.17g} {qi[2]:.17g} {qi[3]:.17g}\n"
             )
     os.replace(tmp, path)
