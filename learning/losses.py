@@ -1,0 +1,276 @@
+"""Losses of the student: cross-teaching, self-teaching, smoothness and their weighted total (paper Eq. 9-14).
+
+The patch photometric loss lives in :mod:`learning.patchmatch`; :func:`min_reprojection_loss` is the
+per-pixel photometric loss used when the patchmatch is ablated away (Table 3, IDs 1-2).
+
+Normalisation: the paper writes the consistency losses as sums over pixels; here they are means over the
+pixels that count, so the weights (1, 0.02, 0.002, 1e-4) do not depend on the image size.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Literal
+
+import torch
+
+from geometry.photometric import edge_aware_smoothness, photometric_error
+
+__all__ = [
+    "LossWeights",
+    "Ablation",
+    "TERM_NAMES",
+    "median_align",
+    "relative_difference",
+    "cross_teaching_loss",
+    "self_teaching_loss",
+    "smoothness_loss",
+    "min_reprojection_loss",
+    "total_loss",
+]
+
+logger = logging.getLogger(__name__)
+
+_EPS = 1e-7
+
+TERM_NAMES = ("patch", "cross_teaching", "self_teaching", "smoothness")
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """lambda_1..lambda_4 of paper Eq. 14. ``patch`` weighs the photometric term, whatever its form."""
+
+    patch: float = 1.0
+    cross_teaching: float = 0.02
+    self_teaching: float = 0.002
+    smoothness: float = 1e-4
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """Which components are on (paper Table 3: CV, LPM, CT, ST), plus two more switches.
+
+    - ``cost_volume``: the DepthNet builds a cost volume (read by the model, not by :func:`total_loss`).
+    - ``learnable_patchmatch``: patch photometric loss with learned offsets (LPM).
+    - ``fixed_patchmatch``: patch photometric loss with the fixed 3x3 pattern instead (needs LPM off).
+    - with both off, the photometric term is the per-pixel :func:`min_reprojection_loss`.
+    - ``cross_teaching`` / ``self_teaching`` / ``smoothness``: whether those terms enter the total.
+    """
+
+    cost_volume: bool = True
+    learnable_patchmatch: bool = True
+    cross_teaching: bool = True
+    self_teaching: bool = True
+    fixed_patchmatch: bool = False
+    smoothness: bool = True
+
+    def __post_init__(self) -> None:
+        if self.learnable_patchmatch and self.fixed_patchmatch:
+            raise ValueError("learnable_patchmatch and fixed_patchmatch exclude each other; switch one off")
+        if self.self_teaching and not self.cost_volume:
+            logger.warning("self-teaching without a cost volume only compares two single-frame predictions")
+
+    @property
+    def photometric_mode(self) -> Literal["learnable", "fixed", "pixel"]:
+        """Form of the photometric term: learnable patchmatch, fixed 3x3 pattern, or per pixel."""
+        if self.learnable_patchmatch:
+            return "learnable"
+        return "fixed" if self.fixed_patchmatch else "pixel"
+
+    def enabled_terms(self) -> tuple[str, ...]:
+        """Names of the loss terms that enter the total, in :data:`TERM_NAMES` order."""
+        on = {
+            "patch": True,
+            "cross_teaching": self.cross_teaching,
+            "self_teaching": self.self_teaching,
+            "smoothness": self.smoothness,
+        }
+        return tuple(name for name in TERM_NAMES if on[name])
+
+    @classmethod
+    def table3(cls, row_id: int) -> Ablation:
+        """The configuration of row ``row_id`` (1..5) of paper Table 3."""
+        rows = {
+            1: dict(cost_volume=False, learnable_patchmatch=False, cross_teaching=False, self_teaching=False),
+            2: dict(cost_volume=True, learnable_patchmatch=False, cross_teaching=False, self_teaching=False),
+            3: dict(cost_volume=True, learnable_patchmatch=True, cross_teaching=False, self_teaching=False),
+            4: dict(cost_volume=True, learnable_patchmatch=True, cross_teaching=True, self_teaching=False),
+            5: dict(cost_volume=True, learnable_patchmatch=True, cross_teaching=True, self_teaching=True),
+        }
+        if row_id not in rows:
+            raise ValueError(f"Table 3 has rows 1..5, got {row_id}")
+        return cls(**rows[row_id])
+
+
+def _check_depth(name: str, depth: torch.Tensor) -> None:
+    if depth.ndim != 4 or depth.shape[1] != 1:
+        raise ValueError(f"{name} must be B,1,H,W, got {tuple(depth.shape)}")
+
+
+def _check_mask(mask: torch.Tensor | None, like: torch.Tensor, name: str = "mask") -> torch.Tensor:
+    """Return a float 0/1 mask ``B,1,H,W`` (all ones when ``mask`` is None)."""
+    if mask is None:
+        return torch.ones_like(like)
+    if mask.shape != like.shape:
+        raise ValueError(f"{name} must be {tuple(like.shape)}, got {tuple(mask.shape)}")
+    return (mask > 0.5).to(like.dtype) if mask.is_floating_point() else mask.to(like.dtype)
+
+
+def _masked_median(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-image median of ``values`` ``B,1,H,W`` over ``mask`` > 0; NaN for an image with no valid pixel."""
+    flat = values.flatten(1).masked_fill(mask.flatten(1) <= 0, float("nan"))
+    return torch.nanmedian(flat, dim=1).values
+
+
+def median_align(
+    depth_src: torch.Tensor, depth_ref: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Scale each image of ``depth_src`` so its median over the valid pixels equals ``depth_ref``'s.
+
+    Args: depth_src, depth_ref ``B,1,H,W`` (positive); mask ``B,1,H,W`` (bool or 0/1) or None (all valid).
+    Returns: ``depth_src * median(depth_ref) / median(depth_src)`` per image, ``B,1,H,W``. An image with no
+    valid pixel, or a non-positive median, is returned unscaled. Gradients flow as written; detach the
+    inputs where the caller wants none.
+    """
+    _check_depth("depth_src", depth_src)
+    _check_depth("depth_ref", depth_ref)
+    if depth_src.shape != depth_ref.shape:
+        raise ValueError(f"depth_src {tuple(depth_src.shape)} and depth_ref {tuple(depth_ref.shape)} differ")
+    valid = _check_mask(mask, depth_src)
+    med_src = _masked_median(depth_src, valid)
+    med_ref = _masked_median(depth_ref, valid)
+    ratio = med_ref / med_src
+    ok = torch.isfinite(ratio) & (med_src > 0) & (med_ref > 0)
+    ratio = torch.where(ok, ratio, torch.ones_like(ratio))
+    return depth_src * ratio.view(-1, 1, 1, 1)
+
+
+def relative_difference(depth_a: torch.Tensor, depth_b: torch.Tensor) -> torch.Tensor:
+    """|a - b| / (a + b) per pixel, ``B,1,H,W`` in [0, 1) for positive depths (paper Eq. 10-11)."""
+    return (depth_a - depth_b).abs() / (depth_a + depth_b).clamp(min=_EPS)
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    # An all-zero mask gives 0 (with a graph), not NaN, so one empty batch cannot poison training.
+    return (values * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def cross_teaching_loss(
+    student_depth: torch.Tensor, teacher_depth: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Cross-teaching consistency (paper Eq. 10): mean over valid pixels of |D - D_hat| / (D + D_hat).
+
+    The teacher's depth is median-aligned per image to the student's (over the valid pixels) because the two
+    networks' scales differ, and the aligned teacher is detached: no gradient reaches the teacher, nor
+    flows through the alignment factor. Args: ``B,1,H,W`` depths, mask ``B,1,H,W`` or None. Returns a scalar.
+    """
+    _check_depth("student_depth", student_depth)
+    if teacher_depth.shape != student_depth.shape:
+        raise ValueError(
+            f"teacher_depth must be {tuple(student_depth.shape)}, got {tuple(teacher_depth.shape)}"
+        )
+    valid = _check_mask(mask, student_depth)
+    teacher = median_align(teacher_depth.detach(), student_depth.detach(), valid).detach()
+    return _masked_mean(relative_difference(student_depth, teacher), valid)
+
+
+def self_teaching_loss(
+    depth: torch.Tensor, depth_aug: torch.Tensor, unoccluded_mask: torch.Tensor
+) -> torch.Tensor:
+    """Self-teaching consistency (paper Eq. 11): mean over R of |D - D_bar| / (D + D_bar).
+
+    Args: depth ``B,1,H,W`` from the original frames (detached here: it is the reference), depth_aug
+    ``B,1,H,W`` from the simulated frames (receives the gradient), unoccluded_mask R ``B,1,H,W``
+    (1 = not masked by the simulator). Masked-out pixels contribute nothing. Returns a scalar.
+    """
+    _check_depth("depth", depth)
+    if depth_aug.shape != depth.shape:
+        raise ValueError(f"depth_aug must be {tuple(depth.shape)}, got {tuple(depth_aug.shape)}")
+    valid = _check_mask(unoccluded_mask, depth, "unoccluded_mask")
+    return _masked_mean(relative_difference(depth.detach(), depth_aug), valid)
+
+
+def smoothness_loss(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Edge-aware smoothness (paper Eq. 12) of the mean-normalised inverse depth ``disp`` ``B,1,h,w``.
+
+    ``image`` ``B,3,H,W`` is area-resized to the disparity's size when they differ (Monodepth2 uses the
+    image at the disparity's scale). Returns a scalar.
+    """
+    _check_depth("disp", disp)
+    if image.ndim != 4 or image.shape[0] != disp.shape[0]:
+        raise ValueError(f"image must be B,C,H,W with B={disp.shape[0]}, got {tuple(image.shape)}")
+    if image.shape[-2:] != disp.shape[-2:]:
+        image = torch.nn.functional.interpolate(image, size=disp.shape[-2:], mode="area")
+    return edge_aware_smoothness(disp, image)
+
+
+def min_reprojection_loss(
+    target: torch.Tensor,
+    warped: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    image_mask: torch.Tensor | None = None,
+    alpha: float = 0.85,
+) -> torch.Tensor:
+    """Per-pixel photometric loss, minimum over the sources (Monodepth2), for the no-patchmatch ablation.
+
+    Args: target ``B,3,H,W``; warped ``B,S,3,H,W`` (sources warped to the target); valid ``B,S,1,H,W`` from
+    :func:`geometry.warp.warp_image` or None (an invalid sample counts as +inf, so the other source wins; a
+    pixel with no valid source is dropped); image_mask ``B,1,H,W`` (e.g. the field-of-view mask) or None.
+    Returns a scalar.
+    """
+    if (
+        target.ndim != 4
+        or warped.ndim != 5
+        or warped.shape[0] != target.shape[0]
+        or warped.shape[2:] != target.shape[1:]
+    ):
+        raise ValueError(
+            f"warped must be B,S,C,H,W matching target {tuple(target.shape)}, got {tuple(warped.shape)}"
+        )
+    B, S, C, H, W = warped.shape
+    errors = photometric_error(warped.reshape(B * S, C, H, W), target.repeat_interleave(S, 0), alpha)
+    errors = errors.reshape(B, S, 1, H, W)
+    if valid is not None:
+        if valid.shape != (B, S, 1, H, W):
+            raise ValueError(f"valid must be {(B, S, 1, H, W)}, got {tuple(valid.shape)}")
+        errors = errors.masked_fill(valid <= 0.5, float("inf"))
+    best = errors.min(dim=1).values  # B,1,H,W
+    keep = torch.isfinite(best).to(target.dtype)
+    if image_mask is not None:
+        keep = keep * _check_mask(image_mask, keep, "image_mask")
+    return _masked_mean(torch.where(keep > 0, best, torch.zeros_like(best)), keep)
+
+
+def total_loss(
+    terms: Mapping[str, torch.Tensor], weights: LossWeights | None = None, ablation: Ablation | None = None
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted total (paper Eq. 14) of the enabled terms.
+
+    Args: terms maps names in :data:`TERM_NAMES` to scalar tensors. Every term that ``ablation`` enables must
+    be present; a switched-off term may be absent and is ignored when present. Unknown names raise (a typo
+    would otherwise silently drop a term).
+    Returns: the total (with graph) and a log dict with each enabled term's unweighted value and "total".
+    """
+    weights = LossWeights() if weights is None else weights
+    ablation = Ablation() if ablation is None else ablation
+    unknown = set(terms) - set(TERM_NAMES)
+    if unknown:
+        raise ValueError(f"unknown loss terms {sorted(unknown)}; expected some of {TERM_NAMES}")
+    enabled = ablation.enabled_terms()
+    missing = [name for name in enabled if name not in terms]
+    if missing:
+        raise ValueError(f"loss terms {missing} are enabled by the ablation but were not given")
+    weight_of = {f.name: getattr(weights, f.name) for f in fields(weights)}
+    total = None
+    log: dict[str, float] = {}
+    for name in enabled:
+        value = terms[name]
+        if value.ndim != 0:
+            raise ValueError(f"loss term {name!r} must be a scalar, got shape {tuple(value.shape)}")
+        weighted = weight_of[name] * value
+        total = weighted if total is None else total + weighted
+        log[name] = float(value.detach())
+    log["total"] = float(total.detach())
+    return total, log

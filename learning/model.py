@@ -1,0 +1,241 @@
+"""The paper's multi-frame model and its training step, written as a pipeline.
+
+predict poses -> build the cost volume -> predict depth -> synthesise views (patch / pixel photometric
+loss) -> cross-teaching against the frozen single-frame teacher -> self-teaching against the depth from
+appearance-simulated frames -> smoothness -> weighted total.
+
+The batch layout is the one of ``hybrid.data.samples.TripletDataset`` (collated): ``images`` /
+``images_aug`` ``B,F,3,H,W`` with the target first, ``offsets`` ``B,F`` (frame offsets from the target),
+``loss_sources`` ``B,S`` and ``lookup`` ``B,V`` (indices into the frames), ``lookup_valid`` ``B,V``,
+``static`` / ``zero_cv`` ``B``, ``K`` ``B,3,3``, ``mask`` ``B,1,H,W``, ``keypoints_xy`` ``B,N,2`` and
+``keypoints_valid`` ``B,N``. Networks see the colour-augmented frames; losses compare the original ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from geometry.warp import warp_image
+from learning.appearance import AppearanceSimulator
+from learning.depth_net import DepthNet
+from learning.losses import (
+    Ablation,
+    LossWeights,
+    cross_teaching_loss,
+    min_reprojection_loss,
+    self_teaching_loss,
+    smoothness_loss,
+    total_loss,
+)
+from learning.patchmatch import LearnablePatchmatch, patch_photometric_loss
+from learning.pose_net import PoseNet
+
+__all__ = ["ModelSettings", "MultiFrameDepthModel", "init_disparity_bias"]
+
+
+@torch.no_grad()
+def init_disparity_bias(decoder: nn.Module, depth: float, min_depth: float, max_depth: float) -> None:
+    """Set the disparity convs' biases so that zero features decode to ``depth`` (mm)."""
+    min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
+    s = (1.0 / depth - min_disp) / (max_disp - min_disp)
+    bias = float(torch.logit(torch.tensor(s)))
+    for name, module in decoder.convs.items():
+        if name.startswith("dispconv_"):
+            module.conv.bias.fill_(bias)
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """Architecture settings (the ``model`` part of a run config)."""
+
+    num_bins: int = 96
+    bin_spacing: str = "linear"
+    d_min_init: float = 10.0
+    d_max_init: float = 150.0
+    min_depth: float = 0.5
+    max_depth: float = 300.0
+    range_momentum: float = 0.99
+    pretrained_path: str = ""
+    patch_stride: int = 2
+    correlation_window: int = 9
+    cost_volume_chunk: int = 8
+    translation_scale: float = 100.0
+    ablation: Ablation = field(default_factory=Ablation)
+
+
+class MultiFrameDepthModel(nn.Module):
+    """DepthNet + PoseNet + (learnable) patchmatch + appearance simulator, and the paper's losses."""
+
+    def __init__(self, settings: ModelSettings | None = None):
+        super().__init__()
+        s = settings or ModelSettings()
+        self.settings = s
+        pretrained = s.pretrained_path or None
+        self.depth_net = DepthNet(
+            num_bins=s.num_bins,
+            d_min=s.d_min_init,
+            d_max=s.d_max_init,
+            spacing=s.bin_spacing,
+            pretrained_path=pretrained,
+            min_depth=s.min_depth,
+            max_depth=s.max_depth,
+            use_cost_volume=s.ablation.cost_volume,
+            chunk=s.cost_volume_chunk,
+            range_momentum=s.range_momentum,
+        )
+        self.pose_net = PoseNet(pretrained_path=pretrained, translation_scale=s.translation_scale)
+        mode = s.ablation.photometric_mode
+        self.patchmatch = (
+            LearnablePatchmatch(
+                window=s.correlation_window, stride=s.patch_stride, learnable=mode == "learnable"
+            )
+            if mode != "pixel"
+            else None
+        )
+        self.appearance = AppearanceSimulator()
+        # Start the decoder at a plausible depth (geometric mean of the initial cost-volume range) instead of
+        # sigmoid(0), which is about 2 * min_depth: otherwise the first EMA updates drag the learned range
+        # far below the scene before the network has learned anything.
+        init_disparity_bias(
+            self.depth_net.decoder, (s.d_min_init * s.d_max_init) ** 0.5, s.min_depth, s.max_depth
+        )
+
+    # ------------------------------------------------------------------------------------------------------
+    # Poses
+    # ------------------------------------------------------------------------------------------------------
+    def predict_poses(self, images: torch.Tensor, offsets: torch.Tensor) -> dict[int, torch.Tensor]:
+        """``src_from_tgt`` ``B,4,4`` for every non-target frame of ``images`` ``B,F,3,H,W`` (target first),
+        keyed by the frame's offset (pairs fed in temporal order, see ``PoseNet.src_from_tgt``)."""
+        poses = {}
+        target = images[:, 0]
+        for f in range(1, images.shape[1]):
+            off = int(offsets[0, f])
+            poses[off] = self.pose_net.src_from_tgt(target, images[:, f], src_is_later=off > 0)
+        return poses
+
+    # ------------------------------------------------------------------------------------------------------
+    # Inference
+    # ------------------------------------------------------------------------------------------------------
+    def forward(
+        self,
+        target: torch.Tensor,
+        sources: torch.Tensor | None,
+        src_from_tgt: torch.Tensor | None,
+        K: torch.Tensor,
+        src_valid: torch.Tensor | None = None,
+        zero_cost_volume: torch.Tensor | None = None,
+        source_features: torch.Tensor | None = None,
+    ) -> dict:
+        """Depth of ``target`` from any number V of lookup frames (see ``DepthNet.forward``)."""
+        return self.depth_net(target, sources, src_from_tgt, K, src_valid, zero_cost_volume, source_features)
+
+    # ------------------------------------------------------------------------------------------------------
+    # Training
+    # ------------------------------------------------------------------------------------------------------
+    def _cost_volume_inputs(self, batch: dict, images_aug: torch.Tensor, poses: dict[int, torch.Tensor]):
+        B = images_aug.shape[0]
+        lookup = batch["lookup"][0]
+        offsets = batch["offsets"][0]
+        sources = images_aug[:, lookup]  # B,V,3,H,W
+        # The cost volume's poses carry no gradient (ManyDepth): the pose is learned from the losses.
+        src_from_tgt = torch.stack([poses[int(offsets[i])] for i in lookup], 1).detach()
+        static = batch["static"].bool()
+        if static.any():
+            # ManyDepth's static-camera augmentation: the lookup frames become the target, pose identity.
+            eye = torch.eye(4, dtype=src_from_tgt.dtype, device=src_from_tgt.device).expand_as(src_from_tgt)
+            sources = torch.where(static.view(B, 1, 1, 1, 1), images_aug[:, :1].expand_as(sources), sources)
+            src_from_tgt = torch.where(static.view(B, 1, 1, 1), eye, src_from_tgt)
+        return sources, src_from_tgt, batch["lookup_valid"].bool(), batch["zero_cv"].bool()
+
+    def photometric_term(self, batch: dict, outputs: dict, poses: dict[int, torch.Tensor]) -> torch.Tensor:
+        """Patch (learnable or fixed) or per-pixel photometric loss, averaged over the decoder scales."""
+        images, K, mask = batch["images"], batch["K"], batch["mask"]
+        target = images[:, 0]
+        src_idx = batch["loss_sources"][0]
+        offsets = batch["offsets"][0]
+        sources = images[:, src_idx]  # B,S,3,H,W
+        src_from_tgt = torch.stack([poses[int(offsets[i])] for i in src_idx], 1)
+        scales = self.depth_net.scales
+        mode = self.settings.ablation.photometric_mode
+        support = None
+        if mode != "pixel":
+            support = self.patchmatch(outputs["penultimate"], batch["keypoints_xy"])
+        losses = []
+        for s in scales:
+            depth = outputs[("depth", s)]
+            if mode == "pixel":
+                warped, valid = zip(
+                    *(
+                        warp_image(sources[:, j], depth, src_from_tgt[:, j], K)
+                        for j in range(sources.shape[1])
+                    )
+                )
+                losses.append(
+                    min_reprojection_loss(target, torch.stack(warped, 1), torch.stack(valid, 1), mask)
+                )
+            else:
+                loss, _ = patch_photometric_loss(
+                    target,
+                    sources,
+                    depth,
+                    src_from_tgt,
+                    K,
+                    batch["keypoints_xy"],
+                    batch["keypoints_valid"],
+                    support,
+                    image_mask=mask,
+                    # The fixed pattern is P2Net's PM (support pixels projected with the centre's depth);
+                    # the learnable one projects the centre with every support pixel's depth (paper Eq. 6-8).
+                    projection="centre" if mode == "learnable" else "support",
+                )
+                losses.append(loss)
+        return torch.stack(losses).mean()
+
+    def training_losses(
+        self,
+        batch: dict,
+        teacher: nn.Module | None = None,
+        weights: LossWeights | None = None,
+        update_range: bool = True,
+    ) -> tuple[torch.Tensor, dict[str, float], dict]:
+        """One training step's losses. Returns (total, log dict of floats, depth outputs)."""
+        ablation = self.settings.ablation
+        weights = weights or LossWeights()
+        images_aug = batch["images_aug"]
+        target_aug = images_aug[:, 0]
+        K, mask = batch["K"], batch["mask"]
+
+        poses = self.predict_poses(images_aug, batch["offsets"])
+        sources, src_from_tgt, src_valid, zero_cv = self._cost_volume_inputs(batch, images_aug, poses)
+        outputs = self.depth_net(target_aug, sources, src_from_tgt, K, src_valid, zero_cv)
+        if update_range and self.training:
+            self.depth_net.update_depth_range(outputs["depth"], mask)
+
+        terms = {"patch": self.photometric_term(batch, outputs, poses)}
+        if ablation.smoothness:
+            target = batch["images"][:, 0]
+            terms["smoothness"] = sum(
+                smoothness_loss(outputs[("disp", s)], target) / (2**s) for s in self.depth_net.scales
+            )
+        if ablation.cross_teaching:
+            if teacher is None:
+                raise ValueError(
+                    "cross-teaching is on but no teacher was given (train the teacher stage first)"
+                )
+            with torch.no_grad():
+                teacher_depth = teacher.predict_depth(target_aug)
+            terms["cross_teaching"] = cross_teaching_loss(outputs["depth"], teacher_depth, mask)
+        if ablation.self_teaching:
+            target_sim, sources_sim, unoccluded = self.appearance(target_aug, sources)
+            outputs_sim = self.depth_net(target_sim, sources_sim, src_from_tgt, K, src_valid, zero_cv)
+            terms["self_teaching"] = self_teaching_loss(
+                outputs["depth"], outputs_sim["depth"], unoccluded * mask
+            )
+        total, log = total_loss(terms, weights, ablation)
+        log["d_min"] = float(self.depth_net.cost_volume.depth_range.d_min)
+        log["d_max"] = float(self.depth_net.cost_volume.depth_range.d_max)
+        outputs["poses"] = poses
+        return total, log, outputs

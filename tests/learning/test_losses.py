@@ -1,0 +1,226 @@
+import pytest
+import torch
+
+from geometry.photometric import edge_aware_smoothness
+from learning.losses import (
+    TERM_NAMES,
+    Ablation,
+    LossWeights,
+    cross_teaching_loss,
+    median_align,
+    min_reprojection_loss,
+    self_teaching_loss,
+    smoothness_loss,
+    total_loss,
+)
+
+
+def _depth(B=2, H=12, W=16, seed=0, lo=20.0, hi=120.0):
+    g = torch.Generator().manual_seed(seed)
+    return lo + (hi - lo) * torch.rand(B, 1, H, W, generator=g)
+
+
+# ---------------------------------------------------------------- median alignment
+
+
+def test_median_align_matches_per_image_median_over_mask():
+    src, ref = _depth(seed=1), _depth(seed=2)
+    mask = torch.rand(src.shape, generator=torch.Generator().manual_seed(3)) > 0.3
+    out = median_align(src, ref, mask)
+    for b in range(src.shape[0]):
+        m = mask[b]
+        torch.testing.assert_close(out[b][m].median(), ref[b][m].median())
+        ratio = ref[b][m].median() / src[b][m].median()
+        torch.testing.assert_close(out[b], src[b] * ratio)  # a pure per-image scale
+
+
+def test_median_align_ignores_masked_outliers_and_empty_images_stay_unscaled():
+    ref = torch.full((2, 1, 4, 4), 10.0)
+    src = torch.full((2, 1, 4, 4), 2.0)
+    src[:, :, 0, :] = 1000.0  # outliers, masked out
+    mask = torch.ones_like(src, dtype=torch.bool)
+    mask[:, :, 0, :] = False
+    mask[1] = False  # image 1 has no valid pixel
+    out = median_align(src, ref, mask)
+    torch.testing.assert_close(out[0, 0, 1:], torch.full((3, 4), 10.0))
+    torch.testing.assert_close(out[1], src[1])
+
+
+# ---------------------------------------------------------------- cross-teaching
+
+
+def test_cross_teaching_zero_on_identical_and_on_scaled_teacher():
+    d = _depth()
+    assert cross_teaching_loss(d, d).item() == pytest.approx(0.0, abs=1e-7)
+    assert cross_teaching_loss(d, 3.5 * d).item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_cross_teaching_hand_value_and_positive():
+    student = torch.tensor([[[[1.0, 3.0]]]])
+    teacher = torch.tensor([[[[2.0, 2.0]]]])
+    # medians: student 1 (lower median of two), teacher 2 -> aligned teacher 1, 1
+    # loss = mean(|1-1|/2, |3-1|/4) = 0.25
+    assert cross_teaching_loss(student, teacher).item() == pytest.approx(0.25)
+    assert cross_teaching_loss(_depth(seed=0), _depth(seed=1)).item() > 0.05
+
+
+def test_cross_teaching_invariant_to_teacher_scale():
+    student, teacher = _depth(seed=0), _depth(seed=1)
+    mask = torch.rand(student.shape, generator=torch.Generator().manual_seed(4)) > 0.5
+    base = cross_teaching_loss(student, teacher, mask)
+    torch.testing.assert_close(cross_teaching_loss(student, 7.0 * teacher, mask), base)
+    torch.testing.assert_close(cross_teaching_loss(student, 0.01 * teacher, mask), base)
+
+
+def test_cross_teaching_gradient_reaches_student_only():
+    student = _depth(seed=0).requires_grad_()
+    teacher = _depth(seed=1).requires_grad_()
+    cross_teaching_loss(student, teacher).backward()
+    assert teacher.grad is None
+    assert student.grad is not None and student.grad.abs().sum() > 0
+
+
+def test_cross_teaching_mask_excludes_pixels():
+    student, teacher = _depth(seed=0), _depth(seed=1)
+    mask = torch.zeros_like(student, dtype=torch.bool)
+    mask[:, :, :6] = True
+    wild = teacher.clone()
+    wild[:, :, 6:] = 1e4  # only outside the mask
+    torch.testing.assert_close(
+        cross_teaching_loss(student, wild, mask), cross_teaching_loss(student, teacher, mask)
+    )
+
+
+# ---------------------------------------------------------------- self-teaching
+
+
+def test_self_teaching_zero_on_identical_positive_otherwise():
+    d = _depth()
+    ones = torch.ones_like(d)
+    assert self_teaching_loss(d, d.clone(), ones).item() == 0.0
+    assert self_teaching_loss(d, _depth(seed=5), ones).item() > 0.05
+
+
+def test_self_teaching_hand_value_and_ignores_masked_pixels():
+    depth = torch.tensor([[[[1.0, 1.0, 1.0]]]])
+    aug = torch.tensor([[[[3.0, 1.0, 500.0]]]])
+    mask = torch.tensor([[[[1.0, 1.0, 0.0]]]])
+    # (|1-3|/4 + 0) / 2 valid pixels = 0.25; the masked 500 does not count
+    assert self_teaching_loss(depth, aug, mask).item() == pytest.approx(0.25)
+    aug_changed = aug.clone()
+    aug_changed[..., 2] = 0.01
+    assert self_teaching_loss(depth, aug_changed, mask).item() == pytest.approx(0.25)
+
+
+def test_self_teaching_gradient_only_to_augmented_branch_and_not_at_masked_pixels():
+    depth = _depth(seed=0).requires_grad_()
+    aug = _depth(seed=1).requires_grad_()
+    mask = torch.ones_like(depth)
+    mask[:, :, :4] = 0
+    self_teaching_loss(depth, aug, mask).backward()
+    assert depth.grad is None
+    assert torch.all(aug.grad[:, :, :4] == 0)
+    assert torch.all(aug.grad[:, :, 4:] != 0)
+
+
+# ---------------------------------------------------------------- smoothness and reprojection
+
+
+def test_smoothness_zero_for_constant_disp_and_positive_for_ramp():
+    img = torch.rand(2, 3, 12, 16)
+    assert smoothness_loss(torch.full((2, 1, 12, 16), 0.3), img).item() == 0.0
+    ramp = torch.linspace(0.1, 1.0, 16).view(1, 1, 1, 16).expand(2, 1, 12, 16)
+    assert smoothness_loss(ramp, img).item() > 0
+
+
+def test_smoothness_scale_invariant_edge_aware_and_resizes_image():
+    disp = torch.rand(1, 1, 8, 8)
+    flat = torch.zeros(1, 3, 8, 8)
+    torch.testing.assert_close(smoothness_loss(5.0 * disp, flat), smoothness_loss(disp, flat))
+    edges = torch.rand(1, 3, 8, 8)
+    assert smoothness_loss(disp, edges) < smoothness_loss(disp, flat)  # image edges lower the penalty
+    big = torch.rand(1, 3, 16, 16)
+    small = torch.nn.functional.interpolate(big, size=(8, 8), mode="area")
+    torch.testing.assert_close(smoothness_loss(disp, big), edge_aware_smoothness(disp, small))
+
+
+def test_min_reprojection_picks_best_source_and_honours_validity():
+    target = torch.rand(1, 3, 10, 10, generator=torch.Generator().manual_seed(0))
+    other = torch.rand(1, 3, 10, 10, generator=torch.Generator().manual_seed(1))
+    assert min_reprojection_loss(target, torch.stack([other, target], 1)).item() == pytest.approx(
+        0.0, abs=1e-6
+    )
+    assert min_reprojection_loss(target, torch.stack([other, other], 1)).item() > 0.05
+    valid = torch.ones(1, 2, 1, 10, 10)
+    valid[:, 1] = 0  # the perfect source is invalid everywhere -> the other is used
+    bad = min_reprojection_loss(target, torch.stack([other, target], 1), valid)
+    torch.testing.assert_close(bad, min_reprojection_loss(target, other.unsqueeze(1)))
+    fov = torch.zeros(1, 1, 10, 10)
+    assert min_reprojection_loss(target, other.unsqueeze(1), image_mask=fov).item() == 0.0
+
+
+# ---------------------------------------------------------------- total and ablation
+
+
+def _terms():
+    return {
+        "patch": torch.tensor(0.7, requires_grad=True),
+        "cross_teaching": torch.tensor(0.3, requires_grad=True),
+        "self_teaching": torch.tensor(0.2, requires_grad=True),
+        "smoothness": torch.tensor(1.5, requires_grad=True),
+    }
+
+
+def test_total_matches_hand_sum_with_paper_weights():
+    terms = _terms()
+    total, log = total_loss(terms, LossWeights(), Ablation())
+    expected = 1.0 * 0.7 + 0.02 * 0.3 + 0.002 * 0.2 + 1e-4 * 1.5
+    assert total.item() == pytest.approx(expected, rel=1e-6)
+    assert log["total"] == pytest.approx(expected, rel=1e-6)
+    assert log["cross_teaching"] == pytest.approx(0.3)
+    total.backward()
+    assert terms["self_teaching"].grad.item() == pytest.approx(0.002)
+    assert terms["smoothness"].grad.item() == pytest.approx(1e-4)
+
+
+def test_switched_off_terms_contribute_nothing_and_need_not_be_present():
+    terms = _terms()
+    ablation = Ablation(cross_teaching=False, self_teaching=False)
+    total, log = total_loss(terms, LossWeights(), ablation)
+    assert total.item() == pytest.approx(0.7 + 1e-4 * 1.5, rel=1e-6)
+    assert "cross_teaching" not in log and "self_teaching" not in log
+    total.backward()
+    assert terms["cross_teaching"].grad is None and terms["self_teaching"].grad is None
+    only = {"patch": torch.tensor(2.0), "smoothness": torch.tensor(1.0)}
+    total2, _ = total_loss(only, LossWeights(smoothness=0.5), ablation)
+    assert total2.item() == pytest.approx(2.5)
+    total3, _ = total_loss(
+        {"patch": torch.tensor(2.0)}, LossWeights(), Ablation(False, False, False, False, smoothness=False)
+    )
+    assert total3.item() == 2.0
+
+
+def test_total_rejects_missing_and_unknown_terms():
+    with pytest.raises(ValueError, match="self_teaching"):
+        total_loss(
+            {"patch": torch.tensor(1.0), "cross_teaching": torch.tensor(1.0), "smoothness": torch.tensor(1.0)}
+        )
+    with pytest.raises(ValueError, match="unknown"):
+        total_loss({**_terms(), "cross_teach": torch.tensor(1.0)})
+    with pytest.raises(ValueError, match="scalar"):
+        total_loss({**_terms(), "patch": torch.ones(2)})
+
+
+def test_ablation_rows_and_photometric_modes():
+    assert Ablation.table3(5) == Ablation()
+    row1 = Ablation.table3(1)
+    assert not row1.cost_volume and row1.photometric_mode == "pixel"
+    assert row1.enabled_terms() == ("patch", "smoothness")
+    assert Ablation.table3(3).photometric_mode == "learnable"
+    assert Ablation.table3(4).enabled_terms() == ("patch", "cross_teaching", "smoothness")
+    assert Ablation(learnable_patchmatch=False, fixed_patchmatch=True).photometric_mode == "fixed"
+    assert Ablation().enabled_terms() == TERM_NAMES
+    with pytest.raises(ValueError):
+        Ablation(fixed_patchmatch=True)
+    with pytest.raises(ValueError):
+        Ablation.table3(6)

@@ -1,0 +1,106 @@
+"""The full model's training step and its test-time inference (batch and streaming)."""
+
+import pytest
+import torch
+
+from geometry.keypoints import select_keypoints
+from learning.inference import StreamingDepth, predict_batch
+from learning.losses import Ablation
+from learning.model import ModelSettings, MultiFrameDepthModel
+
+
+class _Teacher(torch.nn.Module):
+    def predict_depth(self, x):
+        return torch.linspace(10, 60, x.shape[-1]).expand(x.shape[0], 1, *x.shape[-2:]).clone()
+
+
+def _batch(B=2, H=64, W=96, static=(True, False)):
+    torch.manual_seed(0)
+    imgs = torch.rand(B, 3, 3, H, W)
+    kp, kv = select_keypoints(imgs[:, 0], 64)
+    K = torch.tensor([[60.0, 0, 47.5], [0, 60, 31.5], [0, 0, 1]]).expand(B, 3, 3)
+    return dict(
+        images=imgs,
+        images_aug=imgs,
+        offsets=torch.tensor([[0, -1, 1]] * B),
+        loss_sources=torch.tensor([[1, 2]] * B),
+        lookup=torch.tensor([[1]] * B),
+        lookup_valid=torch.ones(B, 1, dtype=torch.bool),
+        static=torch.tensor(static),
+        zero_cv=torch.zeros(B, dtype=torch.bool),
+        K=K,
+        mask=torch.ones(B, 1, H, W),
+        keypoints_xy=kp,
+        keypoints_valid=kv,
+    )
+
+
+@pytest.mark.parametrize(
+    "ablation",
+    [
+        Ablation(),
+        Ablation.table3(1),
+        Ablation.table3(2),
+        Ablation(learnable_patchmatch=False, fixed_patchmatch=True),
+    ],
+    ids=["full", "table3-row1", "table3-row2", "fixed-pm"],
+)
+def test_training_step_reaches_every_parameter(ablation):
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8, ablation=ablation)).train()
+    total, log, _ = model.training_losses(_batch(), teacher=_Teacher())
+    assert torch.isfinite(total) and set(log) >= set(ablation.enabled_terms())
+    total.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    # The offset generator's first conv gets no gradient while the zero-initialised last conv is zero.
+    assert all(n.startswith("patchmatch.offset_generator.conv1") for n in missing), missing
+
+
+def test_training_step_updates_learned_range_only_in_train_mode():
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8))
+    r = model.depth_net.cost_volume.depth_range
+    before = (float(r.d_min), float(r.d_max))
+    model.train().training_losses(_batch(), teacher=_Teacher())
+    assert (float(r.d_min), float(r.d_max)) != before
+    after = (float(r.d_min), float(r.d_max))
+    model.eval().training_losses(_batch(), teacher=_Teacher())
+    assert (float(r.d_min), float(r.d_max)) == after
+
+
+def test_cross_teaching_needs_a_teacher():
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8))
+    with pytest.raises(ValueError, match="teacher"):
+        model.training_losses(_batch(), teacher=None)
+
+
+def test_streaming_equals_batch_forward_with_the_chained_poses():
+    torch.manual_seed(0)
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).eval()
+    H, W, V = 64, 96, 3
+    K = torch.tensor([[[60.0, 0, 47.5], [0, 60, 31.5], [0, 0, 1]]])
+    frames = torch.rand(6, 1, 3, H, W)
+    stream = StreamingDepth(model, K, num_sources=V)
+    results = [stream.push(f) for f in frames]
+    assert [r["sources_used"] for r in results] == [0, 1, 2, 3, 3, 3]
+    # Recompute frame 5 in one batched call with its 3 cached sources and the same (chained) poses.
+    world = torch.stack([r["world_from_camera"] for r in results])
+    src_idx = [2, 3, 4]
+    src_from_tgt = torch.stack([torch.linalg.inv(world[i]) @ world[5] for i in src_idx])[None]
+    with torch.no_grad():
+        ref = model(frames[5], frames[src_idx].transpose(0, 1), src_from_tgt, K)["depth"]
+    assert torch.allclose(results[5]["depth"], ref, rtol=1e-4, atol=1e-4)
+    # Consecutive poses are the pose network's own estimate.
+    with torch.no_grad():
+        cur_from_prev = model.pose_net(frames[4], frames[5])
+    assert torch.allclose(torch.linalg.inv(world[5]) @ world[4], cur_from_prev[0], atol=1e-4)
+    assert set(results[5]["times"]) >= {"features", "pose", "cost_volume", "decoder", "encoder", "total"}
+
+
+@pytest.mark.parametrize("V", [1, 4])
+def test_predict_batch_any_number_of_sources(V):
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).eval()
+    K = torch.tensor([[[60.0, 0, 47.5], [0, 60, 31.5], [0, 0, 1]]])
+    out = predict_batch(model, torch.rand(1, 3, 64, 96), torch.rand(1, V, 3, 64, 96), K)
+    assert out["depth"].shape == (1, 1, 64, 96) and out["src_from_tgt"].shape == (1, V, 4, 4)
+    assert out["times"]["cost_volume"] > 0
+    single = predict_batch(model, torch.rand(1, 3, 64, 96), None, K)
+    assert single["src_from_tgt"] is None and single["times"]["cost_volume"] == 0
