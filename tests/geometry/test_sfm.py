@@ -1,0 +1,102 @@
+"""COLMAP through pycolmap: a rendered sequence is reconstructed; models round-trip; failures explain."""
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy import ndimage
+from scipy.spatial.transform import Rotation
+
+from geometry.sfm import SfmError, read_colmap_model, run_colmap, write_colmap_model
+from geometry.trajectory import absolute_trajectory_error, path_length
+
+
+@pytest.fixture(scope="module")
+def strong_surface_sequence():
+    from hybrid.synth import render_sequence  # the renderer's in-memory entry point
+
+    return render_sequence(scene="surface", frames=20, size=(320, 256), seed=0, texture="strong")
+
+
+@pytest.mark.slow
+def test_colmap_reconstructs_a_rendered_sequence(strong_surface_sequence, tmp_path):
+    seq = strong_surface_sequence
+    images, depths, poses, K = seq.images, seq.depths, seq.world_from_camera, seq.K
+    res = run_colmap(list(images), K, tmp_path, max_num_features=1024, overlap=5, init_min_tri_angle=8.0)
+    assert res.registered_fraction >= 0.9, res.registered
+    unregistered = np.setdiff1d(np.arange(len(images)), res.registered)
+    assert np.isnan(res.world_from_camera[unregistered]).all()
+    ate = absolute_trajectory_error(res.world_from_camera, poses)
+    assert ate["rmse"] / path_length(poses[res.registered]) < 0.01, ate
+    # the known intrinsics were kept fixed
+    cam = next(iter(res.reconstruction.cameras.values()))
+    assert cam.model_name == "PINHOLE"
+    assert np.allclose(cam.params, [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
+
+    # observations: our K and world_from_camera reproject the points onto their pixels (pixel centres at
+    # integers); a half-pixel convention slip would show as a mean offset of 0.5 px
+    residuals, ratios = [], []
+    for i in res.registered:
+        xy, z = res.observation_depths(i)
+        T = res.world_from_camera[i]
+        cam_pts = (res.points[res.observations[i][1]] - T[:3, 3]) @ T[:3, :3]
+        proj = cam_pts @ K.T
+        residuals.append(proj[:, :2] / proj[:, 2:] - xy)
+        assert np.allclose(cam_pts[:, 2], z)
+        # COLMAP's depth at its points is the true depth up to one scale (the Sim(3) scale)
+        ratios.append(ndimage.map_coordinates(depths[i], [xy[:, 1], xy[:, 0]], order=1) / z)
+    residuals = np.concatenate(residuals)
+    assert np.abs(residuals.mean(0)).max() < 0.1
+    assert np.median(np.linalg.norm(residuals, axis=1)) < 0.5
+    ratios = np.concatenate(ratios)
+    assert np.median(ratios) == pytest.approx(ate["scale"], rel=0.02)
+    assert np.median(np.abs(ratios / np.median(ratios) - 1)) < 0.01
+
+
+def test_write_colmap_model_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    K = np.array([[250.0, 0.0, 159.5], [0.0, 260.0, 127.0], [0.0, 0.0, 1.0]])
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.3, (5, 3))).as_matrix()
+    poses[:, :3, 3] = rng.normal(0, 20, (5, 3))
+    poses[3] = np.nan  # an unregistered frame is left out
+    points = rng.normal(0, 30, (50, 3))
+    colours = rng.integers(0, 256, (50, 3), dtype=np.uint8)
+    names = [f"frame{i}.png" for i in range(5)]
+    write_colmap_model(tmp_path / "model", K, (320, 256), poses, points, colours, names)
+    assert {p.name for p in (tmp_path / "model").iterdir()} >= {"cameras.bin", "images.bin", "points3D.bin"}
+
+    rec = pycolmap.Reconstruction(tmp_path / "model")
+    assert rec.num_reg_images() == 4 and rec.num_points3D() == 50
+    cam = rec.cameras[1]
+    assert (cam.model_name, cam.width, cam.height) == ("PINHOLE", 320, 256)
+    assert np.allclose(cam.params, [250.0, 260.0, 160.0, 127.5])  # COLMAP's centre-at-0.5 convention
+    for image in rec.images.values():
+        i = names.index(image.name)
+        cam_from_world = np.eye(4)
+        cam_from_world[:3] = image.cam_from_world().matrix()
+        assert np.allclose(np.linalg.inv(cam_from_world), poses[i], atol=1e-9)
+    back = read_colmap_model(tmp_path / "model", names)
+    assert back.registered.tolist() == [0, 1, 2, 4]
+    assert np.allclose(back.K, K) and back.size == (320, 256)
+    assert np.allclose(back.world_from_camera[back.registered], poses[back.registered], atol=1e-9)
+    order = np.argsort(back.point_ids)
+    assert np.allclose(back.points[order], points) and (back.colours[order] == colours).all()
+
+    write_colmap_model(tmp_path / "text", K, (320, 256), poses[:2], text=True)
+    assert (tmp_path / "text" / "images.txt").exists()
+    assert pycolmap.Reconstruction(tmp_path / "text").num_reg_images() == 2
+
+
+def test_featureless_images_raise_sfm_error_with_a_reason(tmp_path):
+    images = [np.full((64, 80, 3), 120, np.uint8) for _ in range(4)]
+    K = np.array([[80.0, 0, 39.5], [0, 80.0, 31.5], [0, 0, 1]])
+    with pytest.raises(SfmError, match="features per image"):
+        run_colmap(images, K, tmp_path)
+
+
+def test_bad_inputs_are_reported(tmp_path):
+    K = np.eye(3)
+    with pytest.raises(ValueError, match="RGB uint8"):
+        run_colmap([np.zeros((8, 8), np.uint8)], K, tmp_path)
+    with pytest.raises(ValueError, match="skew"):
+        write_colmap_model(tmp_path, np.array([[1.0, 0.1, 0], [0, 1, 0], [0, 0, 1]]), (8, 8), np.eye(4)[None])
