@@ -50,7 +50,7 @@ class ModelConfig:
     num_keypoints: int = 1024  # DSO keypoints per image for the patch loss
     patch_stride: int = 2  # fixed 3x3 pattern stride
     correlation_window: int = 9  # self-correlation window of the offset generator
-    cost_volume_chunk: int = 8  # depth planes per chunk when building the cost volume
+    cost_volume_chunk: int = 0  # depth planes per cost-volume step; 0 = sized automatically to stay in cache
     translation_scale: float = 1.0  # PoseNet translation output scale
 
 
@@ -133,13 +133,13 @@ def _paper() -> TrainConfig:
 
 
 def _cpu() -> TrainConfig:
-    # Small enough to learn something real in under an hour on 2 cores: 160x128, batch 4, a few thousand steps.
+    # Small enough to learn something real in about an hour on 2 cores: 128x96, batch 4, 32 bins.
     cfg = TrainConfig(preset="cpu")
-    cfg.data = DataConfig(width=160, height=128, synth_frames=60, synth_sequences=6)
-    cfg.model = ModelConfig(num_bins=48, num_keypoints=512)
-    cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1500, lr_step_epochs=1000)
-    cfg.teacher = TeacherConfig(flow_max_steps=200, depth_max_steps=600, lr=2e-4, batch_size=4)
-    cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 20, 200, 250
+    cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6)
+    cfg.model = ModelConfig(num_bins=32, num_keypoints=384)
+    cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
+    cfg.teacher = TeacherConfig(flow_max_steps=100, depth_max_steps=300, lr=2e-4, batch_size=4)
+    cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 10, 200, 100
     return cfg
 
 

@@ -197,7 +197,7 @@ class DepthNet(nn.Module):
         min_depth: float = 1.0,
         max_depth: float = 300.0,
         use_cost_volume: bool = True,
-        chunk: int = 8,
+        chunk: int | None = None,
         scales: tuple[int, ...] = (0, 1, 2, 3),
         range_momentum: float = 0.99,
     ):

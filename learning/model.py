@@ -61,7 +61,7 @@ class ModelSettings:
     pretrained_path: str = ""
     patch_stride: int = 2
     correlation_window: int = 9
-    cost_volume_chunk: int = 8
+    cost_volume_chunk: int | None = None  # None: sized automatically
     translation_scale: float = 100.0
     ablation: Ablation = field(default_factory=Ablation)
 

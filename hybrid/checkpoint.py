@@ -1,0 +1,70 @@
+"""Checkpoints: weights, config, learned depth range, step, RNG, format version; atomic writes, safe loads."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import torch
+
+__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "prune_checkpoints"]
+
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable, of another format version or of another model."""
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
+    """Write ``payload`` (plus the format version) to ``path`` atomically: temp file in the same folder, then
+    rename, so a crash never leaves a truncated checkpoint under the final name."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save({"format_version": FORMAT_VERSION, **payload}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, kind: str | None = None, map_location: str = "cpu") -> dict:
+    """Load a checkpoint with ``weights_only=True``; check its format version and (when given) its ``kind``
+    ("student" or "teacher"). Raises CheckpointError naming the file and what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 (torch raises many types for a bad file)
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ckpt, dict) or "format_version" not in ckpt or "model" not in ckpt:
+        raise CheckpointError(f"{path}: not a checkpoint of this project (no format_version / model entries)")
+    if ckpt["format_version"] != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format {ckpt['format_version']}, this version reads {FORMAT_VERSION}"
+        )
+    if kind is not None and ckpt.get("kind") != kind:
+        raise CheckpointError(f"{path}: a {ckpt.get('kind')!r} checkpoint, expected a {kind!r} one")
+    return ckpt
+
+
+def load_state_strict(module: torch.nn.Module, state: dict, path: str | os.PathLike) -> None:
+    """``load_state_dict(strict=True)`` with a message that names the file and the mismatching keys."""
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        first = str(e).splitlines()[:6]
+        raise CheckpointError(
+            f"{path}: weights do not fit this model (another architecture or config?): " + " ".join(first)
+        ) from None
+
+
+def prune_checkpoints(folder: str | os.PathLike, prefix: str, keep_last: int) -> None:
+    """Delete all but the newest ``keep_last`` files named ``{prefix}-step{N}.pt`` in ``folder``."""
+    pattern = re.compile(rf"^{re.escape(prefix)}-step(\d+)\.pt$")
+    found = sorted(
+        (int(m.group(1)), p) for p in Path(folder).glob(f"{prefix}-step*.pt") if (m := pattern.match(p.name))
+    )
+    for _, p in found[: max(0, len(found) - keep_last)]:
+        p.unlink(missing_ok=True)

@@ -1,0 +1,144 @@
+"""Training samples: frames t-1, t, t+1 for the losses and lookup frames for the cost volume.
+
+Each sample is a dict of tensors (collated by the default ``torch.utils.data`` collate):
+
+- ``images``  ``F,3,H,W`` float [0, 1], the frames at ``offsets`` (``F``), target (offset 0) first, then
+  t-1, t+1, then further lookup frames t-2, ... when ``num_lookup > 1``. Losses use these.
+- ``images_aug`` the same frames after one colour jitter shared by the whole sample (Monodepth2); networks
+  see these.
+- ``loss_sources`` indices into ``images`` of the frames the losses warp from (t-1, t+1).
+- ``lookup`` ``V`` indices into ``images`` of the cost-volume frames (t-1, t-2, ...), ``lookup_valid`` ``V``
+  bool (False past the start of the sequence), ``static`` (ManyDepth: lookup replaced by the target with
+  an identity pose) and ``zero_cv`` (ManyDepth: cost volume zeroed).
+- ``K`` ``3,3`` in pixels of the images, ``mask`` ``1,H,W`` field of view, ``keypoints_xy`` ``N,2`` and
+  ``keypoints_valid`` ``N`` (DSO points of the un-augmented target), ``depth_gt`` ``1,H,W`` (0 = none).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from geometry.keypoints import select_keypoints
+from hybrid.data.sequence import Sequence, SequenceError
+
+__all__ = ["TripletDataset", "color_jitter"]
+
+
+def color_jitter(images: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """Monodepth2's colour augmentation (brightness, contrast, saturation 0.2, hue 0.1), one draw for all
+    frames ``F,3,H,W`` of a sample so that they stay photometrically consistent with each other."""
+    import kornia
+
+    b, c, s = rng.uniform(0.8, 1.2, size=3)
+    h = rng.uniform(-0.1, 0.1)
+    out = images * b
+    mean = out.mean(dim=(1, 2, 3), keepdim=True)
+    out = (out - mean) * c + mean
+    gray = kornia.color.rgb_to_grayscale(out.clamp(0, 1))
+    out = (out - gray) * s + gray
+    hsv = kornia.color.rgb_to_hsv(out.clamp(0, 1))
+    hsv[:, 0] = torch.remainder(hsv[:, 0] + h * 2 * np.pi, 2 * np.pi)
+    return kornia.color.hsv_to_rgb(hsv).clamp(0, 1)
+
+
+class TripletDataset(Dataset):
+    """Samples (t-1, t, t+1 and lookup frames) from one or more sequences at a training resolution.
+
+    Args:
+        sequences: sequences with intrinsics and at least 3 frames each.
+        width, height: network input size; frames (and K, mask, depth) are resized to it.
+        num_lookup: cost-volume frames t-1 ... t-num_lookup.
+        static_prob, zero_cv_prob: ManyDepth's augmentation probabilities (DESIGN.md point 8).
+        color_aug: apply :func:`color_jitter` to the network inputs.
+        num_keypoints: DSO keypoints per target (0 disables).
+        seed: the base of the per-sample random draws; ``set_epoch`` changes them between epochs.
+    """
+
+    def __init__(
+        self,
+        sequences: list[Sequence],
+        width: int,
+        height: int,
+        num_lookup: int = 1,
+        static_prob: float = 0.25,
+        zero_cv_prob: float = 0.25,
+        color_aug: bool = True,
+        num_keypoints: int = 1024,
+        seed: int = 0,
+        cache: bool = True,
+    ):
+        if not sequences:
+            raise SequenceError("no training sequences given")
+        self.sequences = []
+        for seq in sequences:
+            if len(seq) < 3:
+                raise SequenceError(
+                    f"{seq.source or seq.name}: {len(seq)} frames; training needs at least 3 (t-1, t, t+1)"
+                )
+            seq.require_K()
+            self.sequences.append(seq.resized(width, height) if seq.size != (height, width) else seq)
+        self.width, self.height = width, height
+        self.num_lookup = num_lookup
+        self.static_prob, self.zero_cv_prob = static_prob, zero_cv_prob
+        self.color_aug = color_aug
+        self.num_keypoints = num_keypoints
+        self.seed = seed
+        self.epoch = 0
+        self.index = [(s, t) for s, seq in enumerate(self.sequences) for t in range(1, len(seq) - 1)]
+        self.offsets = [0, -1, 1] + [-k for k in range(2, num_lookup + 1)]
+        self._cache: dict | None = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _frame(self, s: int, t: int) -> torch.Tensor:
+        key = (s, t)
+        if self._cache is not None and key in self._cache:
+            return self._cache[key]
+        im = torch.from_numpy(np.ascontiguousarray(self.sequences[s].image(t))).permute(2, 0, 1).float() / 255
+        if self._cache is not None:
+            self._cache[key] = im
+        return im
+
+    def __getitem__(self, i: int) -> dict:
+        s, t = self.index[i]
+        seq = self.sequences[s]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        frames, valid = [], []
+        for off in self.offsets:
+            j = t + off
+            ok = 0 <= j < len(seq)
+            frames.append(self._frame(s, j if ok else t))
+            valid.append(ok)
+        images = torch.stack(frames)
+        images_aug = color_jitter(images, rng) if self.color_aug else images
+        mask = torch.ones(1, self.height, self.width)
+        if seq.mask is not None:
+            mask = torch.from_numpy(seq.mask.astype(np.float32))[None]
+        sample = {
+            "images": images,
+            "images_aug": images_aug,
+            "offsets": torch.tensor(self.offsets),
+            "loss_sources": torch.tensor([1, 2]),
+            "lookup": torch.tensor([1] + list(range(3, 3 + self.num_lookup - 1))),
+            "lookup_valid": torch.tensor([valid[1]] + valid[3:]),
+            "static": torch.tensor(bool(rng.random() < self.static_prob)),
+            "zero_cv": torch.tensor(False),
+            "K": torch.from_numpy(seq.K.astype(np.float32)),
+            "mask": mask,
+            "index": torch.tensor(i),
+        }
+        # ManyDepth draws the zero-cost-volume augmentation only for non-static samples.
+        if not sample["static"]:
+            sample["zero_cv"] = torch.tensor(bool(rng.random() < self.zero_cv_prob))
+        if seq.has_depth:
+            sample["depth_gt"] = torch.from_numpy(np.nan_to_num(seq.depth(t)).astype(np.float32))[None]
+        if self.num_keypoints:
+            kp, kv = select_keypoints(images[:1], self.num_keypoints, seed=i, mask=mask[None])
+            sample["keypoints_xy"], sample["keypoints_valid"] = kp[0], kv[0]
+        return sample

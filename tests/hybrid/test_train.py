@@ -1,0 +1,213 @@
+"""hybrid.train end to end on the smoke preset: it learns, resumes exactly, runs under torchrun, fails clearly."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from hybrid.checkpoint import load_checkpoint
+from hybrid.config import make_config
+from hybrid.data.samples import TripletDataset
+from hybrid.train import build_student, load_sequences, main
+
+REPO = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+
+
+def _run(args, timeout=600):
+    return subprocess.run(
+        [sys.executable, "-m", "hybrid.train", *args],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        cwd=REPO,
+        timeout=timeout,
+    )
+
+
+def _losses(run_dir: Path, stage: str) -> dict[int, float]:
+    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows if r["stage"] == stage}
+
+
+def _fixed_batch(cfg):
+    ds = TripletDataset(
+        load_sequences(["synthetic"], cfg),
+        cfg.data.width,
+        cfg.data.height,
+        num_keypoints=cfg.model.num_keypoints,
+        static_prob=0.0,
+        zero_cv_prob=0.0,
+        color_aug=False,
+    )
+    return torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
+
+
+@pytest.mark.slow
+def test_smoke_preset_learns(tmp_path):
+    out = tmp_path / "run"
+    t0 = time.perf_counter()
+    res = _run(["--preset", "smoke", "--data", "synthetic", "--out", str(out)])
+    elapsed = time.perf_counter() - t0
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert elapsed < 300, f"smoke run took {elapsed:.0f} s"
+    for name in (
+        "config.toml",
+        "summary.json",
+        "log.jsonl",
+        "checkpoints/last.pt",
+        "checkpoints/teacher_last.pt",
+    ):
+        assert (out / name).exists(), name
+    assert list((out / "tb").glob("events.out.tfevents.*")), "no TensorBoard event file"
+    ckpt = load_checkpoint(out / "checkpoints" / "last.pt", kind="student")
+    assert ckpt["step"] == 10 and len(ckpt["depth_range"]) == 2
+    # The photometric (patch) term on one fixed batch: trained weights beat the untrained initialisation.
+    cfg = make_config("smoke")
+    batch = _fixed_batch(cfg)
+    torch.manual_seed(123)
+    untrained = build_student(cfg).eval()
+    trained = build_student(cfg).eval()
+    trained.load_state_dict(ckpt["model"])
+    with torch.no_grad():
+        before = untrained.photometric_term(
+            batch, untrained(*_inputs(untrained, batch)), _poses(untrained, batch)
+        )
+        after = trained.photometric_term(batch, trained(*_inputs(trained, batch)), _poses(trained, batch))
+    assert after < 0.9 * before, (float(before), float(after))
+
+
+def _poses(model, batch):
+    return model.predict_poses(batch["images"], batch["offsets"])
+
+
+def _inputs(model, batch):
+    poses = _poses(model, batch)
+    sources, src_from_tgt, valid, zero = model._cost_volume_inputs(batch, batch["images"], poses)
+    return batch["images"][:, 0], sources, src_from_tgt, batch["K"], valid, zero
+
+
+@pytest.mark.slow
+def test_resume_continues_exactly(tmp_path):
+    common = [
+        "--preset",
+        "smoke",
+        "--data",
+        "synthetic:surface",
+        "--stage",
+        "student",
+        "--set",
+        "ablation.cross_teaching=false",
+        "--set",
+        "log_every=1",
+        "--set",
+        "checkpoint_every=3",
+    ]
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert _run([*common, "--out", str(full), "--set", "optim.max_steps=6"]).returncode == 0
+    assert _run([*common, "--out", str(part), "--set", "optim.max_steps=3"]).returncode == 0
+    res = _run([*common, "--out", str(part), "--resume", "--set", "optim.max_steps=6"])
+    assert res.returncode == 0, res.stderr[-3000:]
+    a, b = _losses(full, "student:student"), _losses(part, "student:student")
+    assert sorted(b) == [1, 2, 3, 4, 5, 6]
+    for step in (4, 5, 6):
+        assert b[step] == pytest.approx(a[step], rel=1e-5, abs=1e-7), (step, a, b)
+    wa = load_checkpoint(full / "checkpoints" / "last.pt")["model"]
+    wb = load_checkpoint(part / "checkpoints" / "last.pt")["model"]
+    assert all(torch.allclose(wa[k].float(), wb[k].float(), atol=1e-5) for k in wa)
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_hold_the_same_weights(tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--standalone",
+        "-m",
+        "hybrid.train",
+        "--preset",
+        "smoke",
+        "--data",
+        "synthetic:surface",
+        "--stage",
+        "student",
+        "--set",
+        "ablation.cross_teaching=false",
+        "--set",
+        "optim.max_steps=3",
+        "--out",
+        str(out),
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=ENV, cwd=REPO, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["weights_consistent"] is True
+
+
+def test_bad_inputs_fail_clearly(tmp_path, capsys):
+    out = str(tmp_path / "run")
+    cases = [
+        (["--data", str(tmp_path / "missing")], "does not exist"),
+        (["--data", str(tmp_path)], "no images"),
+        (["--data", "synthetic", "--set", "loss.nonsense=1"], "no such config key"),
+        (["--data", "synthetic", "--set", "data.synth_frames=2"], "at least 3"),
+    ]
+    for extra, message in cases:
+        code = main(["--preset", "smoke", "--out", out, "--stage", "student", *extra])
+        err = capsys.readouterr().err
+        assert code == 2 and message in err, (extra, err)
+
+
+def test_checkpoint_of_another_model_is_refused(tmp_path, capsys):
+    cfg = make_config("smoke")
+    from hybrid.checkpoint import save_checkpoint
+
+    model = build_student(cfg)
+    save_checkpoint(tmp_path / "student.pt", {"kind": "student", "model": model.state_dict()})
+    # A student checkpoint given where the teacher belongs.
+    code = main(
+        [
+            "--preset",
+            "smoke",
+            "--data",
+            "synthetic",
+            "--out",
+            str(tmp_path / "r"),
+            "--stage",
+            "student",
+            "--teacher",
+            str(tmp_path / "student.pt"),
+        ]
+    )
+    assert code == 2 and "expected a 'teacher'" in capsys.readouterr().err
+    # Weights of another architecture (more depth bins) under --resume.
+    other = build_student(make_config("smoke", overrides=["model.num_bins=24"]))
+    run = tmp_path / "r2"
+    save_checkpoint(
+        run / "checkpoints" / "last.pt", {"kind": "student", "model": other.state_dict(), "step": 1}
+    )
+    code = main(
+        [
+            "--preset",
+            "smoke",
+            "--data",
+            "synthetic",
+            "--out",
+            str(run),
+            "--stage",
+            "student",
+            "--resume",
+            "--set",
+            "ablation.cross_teaching=false",
+        ]
+    )
+    assert code == 2 and "do not fit this model" in capsys.readouterr().err
