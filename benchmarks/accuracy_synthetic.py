@@ -1,0 +1,97 @@
+"""Depth accuracy on held-out synthetic sequences: a trained checkpoint vs an untrained network vs constant depth.
+
+Held-out sequences are rendered with seeds the training never used (training uses seeds cfg.seed + i for
+i < data.synth_sequences; these start at 1000), one lumen and one surface family each by default, at the
+checkpoint's input size. Depth is predicted in streaming mode with V source frames; metrics use per-frame
+median scaling, the mask 1e-3 < gt < 150 mm and the clamp (DESIGN.md's protocol), with 95% CIs over frames.
+The constant-depth baseline predicts one value everywhere (after median scaling: the frame's median depth).
+
+    python benchmarks/accuracy_synthetic.py CKPT [--sequences 4] [--frames 20] [--views 2]
+        [--out benchmarks/results/accuracy_synthetic.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hybrid.checkpoint import load_checkpoint, load_state_strict
+from hybrid.config import config_from_dict
+from hybrid.metrics import DEPTH_METRIC_KEYS, evaluate_depth, format_table
+from hybrid.synth import render_sequence
+from hybrid.train import build_student
+from learning.inference import StreamingDepth
+
+
+def predict(model, seq, views: int) -> list[np.ndarray]:
+    K = torch.from_numpy(seq.K).float()[None]
+    stream = StreamingDepth(model, K, num_sources=views)
+    out = []
+    for im in seq.images:
+        frame = torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255
+        out.append(stream.push(frame)["depth"][0, 0].numpy())
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--sequences", type=int, default=4)
+    p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--views", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "accuracy_synthetic.json"))
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    ckpt = load_checkpoint(args.checkpoint, kind="student")
+    cfg = config_from_dict(ckpt["config"], args.checkpoint)
+    trained = build_student(cfg).eval()
+    load_state_strict(trained, ckpt["model"], args.checkpoint)
+    torch.manual_seed(0)
+    untrained = build_student(cfg).eval()
+    size = (cfg.data.width, cfg.data.height)
+    gts, preds = [], {"trained": [], "untrained": [], "constant": []}
+    for i in tqdm(range(args.sequences), desc="held-out sequences"):
+        scene = ("lumen", "surface")[i % 2]
+        seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=1000 + i)
+        gts += list(seq.depths)
+        with torch.no_grad():
+            preds["trained"] += predict(trained, seq, args.views)
+            preds["untrained"] += predict(untrained, seq, args.views)
+        preds["constant"] += [np.ones_like(d) for d in seq.depths]
+    results = {name: evaluate_depth(gts, p, max_depth=150.0) for name, p in preds.items()}
+    print(format_table(results, DEPTH_METRIC_KEYS[:7]))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def plain(x):
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [plain(v) for v in x]
+        return float(x) if isinstance(x, np.floating | np.integer) else x
+
+    out.write_text(
+        json.dumps(
+            {
+                "checkpoint": str(args.checkpoint),
+                "step": int(ckpt.get("step", -1)),
+                "views": args.views,
+                "sequences": args.sequences,
+                "frames": args.frames,
+                "size": list(size),
+                "results": plain(results),
+            },
+            indent=2,
+        )
+    )
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
