@@ -51,7 +51,7 @@ class ModelConfig:
     patch_stride: int = 2  # fixed 3x3 pattern stride
     correlation_window: int = 9  # self-correlation window of the offset generator
     cost_volume_chunk: int = 0  # depth planes per cost-volume step; 0 = sized automatically to stay in cache
-    translation_scale: float = 1.0  # PoseNet translation output scale
+    translation_scale: float = 100.0  # PoseNet: mm per unit of its (0.01-scaled) raw translation output
 
 
 @dataclass

@@ -1,0 +1,330 @@
+"""python -m hybrid.reconstruct: every output is written and consistent with the model, the depth maps and the
+poses; frames map to the network input and back; refinement uses the skip edges the right way round; bad input
+fails with exit status 2, one message and no output folder."""
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from geometry.camera import read_tum
+from geometry.pointcloud import read_ply
+from geometry.sfm import read_colmap_model
+from geometry.trajectory import absolute_trajectory_error
+from hybrid import reconstruct as rc
+from hybrid.checkpoint import save_checkpoint
+from hybrid.config import config_to_dict, make_config
+from hybrid.data.sequence import Sequence, read_sequence
+from hybrid.synth import generate_sequence
+from hybrid.train import build_student
+
+N, W, H = 10, 128, 96
+
+
+def _save_student(path: Path, cfg, kind: str = "student", seed: int = 0) -> Path:
+    torch.manual_seed(seed)
+    model = build_student(cfg)
+    r = model.depth_net.cost_volume.depth_range
+    payload = {"kind": kind, "step": 0, "config": config_to_dict(cfg), "model": model.state_dict()}
+    payload["depth_range"] = [float(r.d_min), float(r.d_max)]
+    return save_checkpoint(path, payload)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("recon")
+    generate_sequence(root / "seq", scene="lumen", frames=N, size=(W, H), seed=0)
+    ckpt = _save_student(root / "student.pt", make_config("smoke"))
+    return root, root / "seq", ckpt
+
+
+@pytest.fixture(scope="module")
+def recon(data):
+    root, seq, ckpt = data
+    out = root / "out"
+    assert rc.main([str(seq), "--checkpoint", str(ckpt), "--out", str(out), "--quiet"]) == 0
+    return out, json.loads((out / rc.INFO_NAME).read_text())
+
+
+def _no_leftovers(parent: Path, name: str) -> None:
+    assert not (parent / name).exists()
+    assert not [p for p in parent.iterdir() if p.name.startswith(f".{name}.")], list(parent.iterdir())
+
+
+def test_every_output_is_written_and_consistent(data, recon):
+    _, seq_dir, _ = data
+    out, info = recon
+    seq = read_sequence(seq_dir)
+
+    depths = sorted((out / "depth").glob("*.npy"))
+    assert [p.name for p in depths] == [f"{i:06d}.npy" for i in range(N)]
+    for p in depths:
+        d = np.load(p)
+        assert d.dtype == np.float32 and d.shape == (H, W)  # input resolution, not the network's 64x64
+        assert np.isfinite(d).all() and (d > 0).all()  # no mask: every pixel has a depth
+    vis = sorted((out / "depth_vis").glob("*.png"))
+    assert len(vis) == N and cv2.imread(str(vis[0])).shape == (H, W, 3)
+
+    _, poses = read_tum(out / "poses.txt")
+    _, unrefined = read_tum(out / "poses_unrefined.txt")
+    assert len(poses) == len(unrefined) == N
+    assert len([ln for ln in (out / "poses.txt").read_text().splitlines() if not ln.startswith("#")]) == N
+    assert np.allclose(unrefined[0], np.eye(4)) and np.allclose(poses[0], np.eye(4), atol=1e-5)
+    assert not np.allclose(poses, unrefined, atol=1e-6)  # the pose graph moved something
+
+    # cloud.ply is the fusion of the written depth maps with poses.txt and the sequence's K
+    points, colours = read_ply(out / "cloud.ply")
+    assert len(points) == info["cloud"]["num_points"] > 1000 and colours is not None
+    cs = info["cloud"]
+    ref, _ = rc.fuse_cloud(
+        lambda i: np.load(depths[i]), seq.image, seq.K, poses, None, cs["stride"], cs["voxel_size"]
+    )
+    assert np.allclose(np.sort(points, 0), np.sort(ref, 0), atol=1e-3 * cs["voxel_size"] + 1e-4)
+    # ... so a pixel of frame 0 back-projected by hand lies within one voxel of the cloud
+    u, v = 40, 30
+    z = np.load(depths[0])[v, u]
+    p = z * np.linalg.solve(seq.K, [u, v, 1.0])
+    assert np.linalg.norm(points - p, axis=1).min() < np.sqrt(3) * cs["voxel_size"]
+
+    model = read_colmap_model(out / "sparse", info["frame_names"])
+    assert model.registered.tolist() == list(range(N)) and model.size == (W, H)
+    assert np.allclose(model.K, seq.K) and np.allclose(model.world_from_camera, poses, atol=1e-6)
+    assert len(model.points) == len(points)
+
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64") >= 2 and "ATE RMSE" in html
+    # ATE before and after refinement, as recomputed here
+    ate = info["trajectory_vs_gt"]["ate"]
+    assert set(ate) == {"unrefined", "refined"}
+    for name, T in (("unrefined", unrefined), ("refined", poses)):
+        assert ate[name]["rmse"] == pytest.approx(
+            absolute_trajectory_error(T, seq.world_from_camera)["rmse"], rel=1e-6
+        )
+    assert info["fps"]["total"] > 0 and info["num_sources"] == 2 and info["refine"] is True
+    assert info["network_size"] == [64, 64] and info["input_size"] == [W, H]
+
+
+def test_depth_is_the_networks_prediction_mapped_back(data, recon):
+    """Frame 0 has no source frame: its depth is the single-frame forward pass, resized as inverse depth."""
+    _, seq_dir, ckpt = data
+    out, info = recon
+    loaded = rc.load_model(ckpt)
+    plan = rc.plan_frames(read_sequence(seq_dir), 64, 64)
+    image = torch.from_numpy(plan.network_image(0)).permute(2, 0, 1)[None].float() / 255
+    K = torch.tensor(plan.K_net, dtype=torch.float32)[None]
+    with torch.no_grad():
+        depth = loaded.model(image, None, None, K)["depth"][0, 0].numpy()
+    expected = cv2.resize(1 / depth, (W, H), interpolation=cv2.INTER_LINEAR)
+    assert np.allclose(np.load(out / "depth" / "000000.npy"), 1 / expected, rtol=1e-5)
+    assert np.allclose(info["K_network"], plan.K_net)
+
+
+def test_frame_plan_crops_to_the_mask_and_maps_depth_back():
+    h, w = 40, 60
+    mask = np.zeros((h, w), bool)
+    yy, xx = np.mgrid[:h, :w]
+    mask[((xx - 29.5) / 20) ** 2 + ((yy - 19.5) / 16) ** 2 <= 1] = True  # ellipse, bbox x 10..49, y 4..35
+    ys, xs = np.nonzero(mask)
+    K = np.array([[50.0, 0, 29.5], [0, 50.0, 19.5], [0, 0, 1]])
+    images = np.random.default_rng(0).integers(0, 255, (2, h, w, 3), dtype=np.uint8)
+    plan = rc.plan_frames(Sequence(images=images, K=K, mask=mask), 32, 32)
+    x0, y0, cw, ch = plan.crop
+    assert (x0, y0, x0 + cw - 1, y0 + ch - 1) == (xs.min(), ys.min(), xs.max(), ys.max())
+    assert plan.network_image(0).shape == (32, 32, 3)
+    # a 3D point projects to matching pixels: full frame -> crop -> resize (pixel centres at integers)
+    X = np.array([3.0, -2.0, 40.0])
+    u, v = (K @ X)[:2] / X[2]
+    un, vn = (plan.K_net @ X)[:2] / X[2]
+    assert un == pytest.approx((u - x0 + 0.5) * 32 / cw - 0.5) and vn == pytest.approx(
+        (v - y0 + 0.5) * 32 / ch - 0.5
+    )
+    full = plan.depth_to_full(np.full((32, 32), 7.0, np.float32))
+    assert full.shape == (h, w)
+    assert np.allclose(full[mask], 7.0) and (full[~mask] == 0).all()
+
+
+class _OraclePoseNet(nn.Module):
+    """Ground-truth relative poses plus fixed noise per frame pair, found by matching the input images."""
+
+    def __init__(self, frames: list[torch.Tensor], world_from_camera: np.ndarray, seed: int):
+        super().__init__()
+        self.frames, self.T, self.seed = frames, world_from_camera, seed
+
+    def _index(self, image: torch.Tensor) -> int:
+        return next(i for i, f in enumerate(self.frames) if torch.equal(f, image))
+
+    def forward(self, earlier: torch.Tensor, later: torch.Tensor) -> torch.Tensor:
+        from scipy.spatial.transform import Rotation
+
+        i, j = self._index(earlier), self._index(later)
+        later_from_earlier = np.linalg.inv(self.T[j]) @ self.T[i]
+        if self.seed is None:
+            return torch.tensor(later_from_earlier, dtype=torch.float32)[None]
+        rng = np.random.default_rng([self.seed, i, j])
+        noise = np.eye(4)
+        noise[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix()
+        noise[:3, 3] = rng.normal(0, 0.15 * np.linalg.norm(later_from_earlier[:3, 3]) + 0.05, 3)
+        return torch.tensor(noise @ later_from_earlier, dtype=torch.float32)[None]
+
+
+def _oracle_run(ckpt, plan, seq, noise_seed):
+    frames = [torch.from_numpy(plan.network_image(i)).permute(2, 0, 1)[None].float() / 255 for i in range(N)]
+    model = rc.load_model(ckpt).model
+    model.pose_net = _OraclePoseNet(frames, seq.world_from_camera, noise_seed)
+    inference = rc.SequenceInference(model, plan.K_net, num_sources=2)
+    for i in range(N):
+        inference.push(plan.network_image(i))
+    unrefined = np.stack(inference.poses)
+    return inference, unrefined, rc.refine_trajectory(inference.edges, unrefined)
+
+
+def test_refinement_with_skip_edges_lowers_the_ate_of_noisy_odometry(data):
+    """End to end through SequenceInference and the pose graph: exact relative poses give back the exact
+    trajectory (a skip edge taken the wrong way round would pull it away), noisy ones drift less."""
+    _, seq_dir, ckpt = data
+    seq = read_sequence(seq_dir)
+    plan = rc.plan_frames(seq, 64, 64)
+    gt = seq.world_from_camera
+    inference, unrefined, refined = _oracle_run(ckpt, plan, seq, None)
+    assert set(inference.edges) == {(t, t + d) for d in (1, 2, 4) for t in range(N - d)}
+    expected = np.linalg.inv(gt[0]) @ gt  # frame 0 is the world
+    assert np.allclose(unrefined, expected, atol=1e-4) and np.allclose(refined, expected, atol=1e-4)
+    gains = []
+    for seed in range(3):
+        _, unrefined, refined = _oracle_run(ckpt, plan, seq, seed)
+        before = absolute_trajectory_error(unrefined, gt)["rmse"]
+        gains.append(absolute_trajectory_error(refined, gt)["rmse"] / before)
+    assert np.mean(gains) < 0.85, gains
+
+
+def test_video_input_writes_beside_the_video(data, tmp_path):
+    _, seq_dir, ckpt = data
+    seq = read_sequence(seq_dir)
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    for i in range(4):
+        writer.write(cv2.cvtColor(seq.image(i), cv2.COLOR_RGB2BGR))
+    writer.release()
+    shutil.copy(seq_dir / "intrinsics.txt", tmp_path / "intrinsics.txt")
+    assert rc.main([str(video), "--checkpoint", str(ckpt), "--frames", "1", "--no-refine", "--quiet"]) == 0
+    out = tmp_path / "clip_reconstruction"
+    assert np.load(out / "depth" / "000003.npy").shape == (H, W)
+    assert not (out / "poses_unrefined.txt").exists() and len(read_tum(out / "poses.txt")[1]) == 4
+
+
+def test_without_weights_a_fresh_model_runs_with_a_loud_warning(data, tmp_path, monkeypatch, caplog):
+    _, seq_dir, _ = data
+    monkeypatch.setattr(rc, "DEFAULT_WEIGHTS", tmp_path / "weights" / "default.pt")
+    out = tmp_path / "out"
+    args = [
+        str(seq_dir),
+        "--out",
+        str(out),
+        "--max-frames",
+        "3",
+        "--frames",
+        "1",
+        "--size",
+        "64x64",
+        "--quiet",
+    ]
+    assert rc.main(args) == 0
+    assert "MEANINGLESS" in caplog.text
+    assert "MEANINGLESS" in (out / "report.html").read_text()
+    info = json.loads((out / rc.INFO_NAME).read_text())
+    assert info["model"]["source"] == "untrained" and info["num_frames"] == 3
+    # hybrid.evaluate rebuilds the very same untrained weights from reconstruction.json
+    rebuilt = rc.model_for_info(info)
+    plan = rc.plan_frames(read_sequence(seq_dir), 64, 64)
+    _, first = next(rc.run_inference(rebuilt.model, plan, 1, skip_deltas=(), progress=False))
+    assert np.array_equal(first["depth_full"], np.load(out / "depth" / "000000.npy"))
+
+
+def _bad_case(root: Path, seq_dir: Path, ckpt: Path, case: str) -> tuple[list[str], str]:
+    if case == "missing checkpoint":
+        return [str(seq_dir), "--checkpoint", str(root / "nope.pt")], "checkpoint not found"
+    if case == "teacher checkpoint":
+        return [
+            str(seq_dir),
+            "--checkpoint",
+            str(_save_student(root / "t.pt", make_config("smoke"), "teacher")),
+        ], ("'teacher' checkpoint")
+    if case == "other architecture":
+        cfg = make_config("smoke")
+        path = _save_student(root / "other.pt", make_config("smoke", overrides=["model.num_bins=8"]))
+        ck = torch.load(path, weights_only=True)
+        ck["config"] = config_to_dict(cfg)  # claims 16 bins, holds 8-bin weights
+        torch.save(ck, path)
+        return [str(seq_dir), "--checkpoint", str(path)], "do not fit this model"
+    if case == "no intrinsics":
+        bare = root / "bare"
+        shutil.copytree(seq_dir / "images", bare / "images")
+        return [str(bare), "--checkpoint", str(ckpt)], "--estimate-intrinsics"
+    if case == "too few frames":
+        return [str(seq_dir), "--checkpoint", str(ckpt), "--frames", "10"], "need at least 11"
+    raise AssertionError(case)
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["missing checkpoint", "teacher checkpoint", "other architecture", "no intrinsics", "too few frames"],
+)
+def test_bad_input_exits_2_with_one_message_and_no_output(data, tmp_path, capsys, case):
+    _, seq_dir, ckpt = data
+    args, phrase = _bad_case(tmp_path, seq_dir, ckpt, case)
+    out = tmp_path / "result"
+    assert rc.main([*args, "--out", str(out), "--quiet"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and phrase in err[0], err
+    if case == "no intrinsics":
+        assert "intrinsics.txt" in err[0]
+    _no_leftovers(tmp_path, "result")
+
+
+def test_a_failure_while_writing_leaves_no_output(data, tmp_path, monkeypatch):
+    _, seq_dir, ckpt = data
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(rc, "write_colmap_model", broken)
+    with pytest.raises(OSError, match="disk full"):
+        rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--out", str(tmp_path / "result"), "--quiet"])
+    _no_leftovers(tmp_path, "result")
+
+
+def test_an_existing_output_needs_overwrite(data, tmp_path, capsys):
+    _, seq_dir, ckpt = data
+    out = tmp_path / "result"
+    out.mkdir()
+    (out / "old.txt").write_text("x")
+    args = [str(seq_dir), "--checkpoint", str(ckpt), "--out", str(out), "--max-frames", "3", "--quiet"]
+    assert rc.main(args) == 2 and "--overwrite" in capsys.readouterr().err
+    assert rc.main([*args, "--overwrite"]) == 0
+    assert not (out / "old.txt").exists() and (out / "cloud.ply").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".result.")]  # no temporary folder left
+
+
+@pytest.mark.slow
+def test_estimate_intrinsics_by_colmap_self_calibration(tmp_path):
+    seq_dir = tmp_path / "strong"
+    generate_sequence(seq_dir, scene="surface", frames=16, size=(256, 192), seed=0, texture="strong")
+    bare = tmp_path / "bare"
+    shutil.copytree(seq_dir / "images", bare / "images")
+    ckpt = _save_student(tmp_path / "s.pt", make_config("smoke"))
+    out = tmp_path / "out"
+    assert (
+        rc.main([str(bare), "--checkpoint", str(ckpt), "--estimate-intrinsics", "--out", str(out), "--quiet"])
+        == 0
+    )
+    info = json.loads((out / rc.INFO_NAME).read_text())
+    K_true = np.loadtxt(seq_dir / "intrinsics.txt")
+    K = np.array(info["K_full"])
+    assert info["intrinsics"]["source"].startswith("ESTIMATED") and info["intrinsics"]["registered"] >= 12
+    assert K[0, 0] == pytest.approx(K_true[0, 0], rel=0.03) and np.allclose(K[:2, 2], K_true[:2, 2])
+    assert "estimated by COLMAP self-calibration" in (out / "report.html").read_text()
