@@ -118,7 +118,9 @@ def build_pose_graph(
         # Monocular translations have an arbitrary scale: tie the noise to the typical measured step.
         steps = [np.linalg.norm(np.asarray(T)[:3, 3]) for (i, j), T in edges.items() if abs(j - i) == 1]
         steps = steps or [np.linalg.norm(np.asarray(T)[:3, 3]) / abs(j - i) for (i, j), T in edges.items()]
-        trans_sigma = max(0.1 * float(np.median(steps)), 1e-9) if steps else 1.0
+        # Camera pauses give exactly-zero steps; they must not shrink the noise to nothing.
+        moving = [x for x in steps if x > 1e-12]
+        trans_sigma = 0.1 * float(np.median(moving)) if moving else 1.0
     weights = weights or {}
     huber = gtsam.noiseModel.mEstimator.Huber.Create(huber_k)
     graph = gtsam.NonlinearFactorGraph()
