@@ -23,7 +23,7 @@ demo: $(STAMP)
 
 ## make test: the whole test suite (notebooks included)
 test: $(STAMP)
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) -q
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) -q --durations=15
 
 lint: $(STAMP)
 	$(BIN)/ruff check geometry learning hybrid tests benchmarks scripts
