@@ -1,8 +1,10 @@
 """COLMAP structure from motion through pycolmap (4.x API): run it on a sequence, export models for COLMAP.
 
-``run_colmap`` runs SIFT extraction, sequential matching and incremental mapping with known, fixed
-intrinsics (one PINHOLE camera that bundle adjustment does not refine) and returns poses, sparse points and
-per-image observations in this project's conventions.
+``run_colmap`` runs SIFT extraction, sequential matching and incremental mapping and returns poses, sparse
+points and per-image observations in this project's conventions. With a known K the camera is one fixed
+PINHOLE camera that bundle adjustment does not refine; with ``K=None`` COLMAP self-calibrates one camera of
+``camera_model`` (focal length and distortion refined by bundle adjustment, principal point fixed at the image
+centre) and the result carries the estimated K.
 
 Pixel convention: COLMAP puts the top-left corner of the image at (0, 0), so pixel centres sit at half
 integers; this project puts pixel centres at integers (DESIGN.md). Principal points going to COLMAP get
@@ -16,7 +18,7 @@ import logging
 import os
 import re
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +27,20 @@ import cv2
 import numpy as np
 import pycolmap
 
-__all__ = ["SfmError", "SfmResult", "run_colmap", "write_colmap_model", "read_colmap_model"]
+__all__ = [
+    "SELF_CALIBRATION_MODELS",
+    "SfmError",
+    "SfmResult",
+    "run_colmap",
+    "write_colmap_model",
+    "read_colmap_model",
+]
 
 logger = logging.getLogger(__name__)
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+# Camera models that run_colmap self-calibrates (K=None): their K is calibration_matrix() of f, cx, cy.
+SELF_CALIBRATION_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
 
 
 class SfmError(RuntimeError):
@@ -49,7 +60,12 @@ class SfmResult:
             centres at integers) and an ``M_i`` int array of row indices into ``points``; empty for
             unregistered frames.
         reconstruction: the pycolmap.Reconstruction (COLMAP's pixel convention, ids from 1).
-        K: the 3x3 intrinsics used (this project's convention); size: (width, height).
+        K: the 3x3 intrinsics used, the estimated ones when self-calibrated (this project's convention:
+            pixel centres at integers); size: (width, height).
+        camera_model: COLMAP's model name of the camera; camera_params: its parameters as COLMAP stores
+            them (principal point with pixel centres at half integers); extra_params: the distortion terms
+            among them (``k1`` for SIMPLE_RADIAL; empty for pinhole models).
+        self_calibrated: whether COLMAP estimated the camera (``K=None``) rather than keeping a given K.
     """
 
     image_names: list[str]
@@ -64,6 +80,10 @@ class SfmResult:
     size: tuple[int, int]
     num_models: int = 1
     stats: dict = field(default_factory=dict)
+    camera_model: str = "PINHOLE"
+    camera_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    extra_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    self_calibrated: bool = False
 
     @property
     def num_frames(self) -> int:
@@ -99,10 +119,21 @@ def _colmap_params(K: np.ndarray) -> list[float]:
     return [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
 
 
+def _K_of_camera(camera: pycolmap.Camera) -> np.ndarray:
+    """3x3 K of a COLMAP camera with pixel centres at integers (COLMAP's sit at half integers)."""
+    K = np.array(camera.calibration_matrix(), dtype=np.float64)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
 def _prepare_images(
-    images: Sequence[np.ndarray] | str | os.PathLike, work_dir: Path, image_names: Sequence[str] | None
+    images: Iterable[np.ndarray] | str | os.PathLike, work_dir: Path, image_names: Sequence[str] | None
 ) -> tuple[Path, list[str], tuple[int, int]]:
-    """The image folder COLMAP reads, the frame names in order, and the image size (W, H)."""
+    """The image folder COLMAP reads, the frame names in order, and the image size (W, H).
+
+    Frames given as arrays are written one at a time as they come, so a generator keeps memory bounded.
+    """
     if isinstance(images, (str, os.PathLike)):
         folder = Path(images)
         if not folder.is_dir():
@@ -117,20 +148,28 @@ def _prepare_images(
         if first is None:
             raise ValueError(f"{folder / names[0]}: cannot read this image")
         return folder, names, (first.shape[1], first.shape[0])
-    frames = list(images)
-    if not frames:
-        raise ValueError("no images given")
-    h, w = frames[0].shape[:2]
-    for i, im in enumerate(frames):
-        if im.shape[:2] != (h, w) or im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 3:
-            raise ValueError(f"image {i} must be RGB uint8 {(h, w, 3)}, got {im.dtype} {im.shape}")
-    names = list(image_names) if image_names is not None else [f"{i:06d}.png" for i in range(len(frames))]
-    if len(names) != len(frames):
-        raise ValueError(f"{len(names)} image names for {len(frames)} images")
+    given_names = list(image_names) if image_names is not None else None
     folder = work_dir / "images"
     folder.mkdir(parents=True, exist_ok=True)
-    for name, im in zip(names, frames):
+    names: list[str] = []
+    h = w = 0
+    count = 0
+    for i, im in enumerate(images):
+        im = np.asarray(im)
+        if i == 0:
+            h, w = im.shape[:2]
+        if im.shape[:2] != (h, w) or im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 3:
+            raise ValueError(f"image {i} must be RGB uint8 {(h, w, 3)}, got {im.dtype} {im.shape}")
+        count += 1
+        if given_names is not None and i >= len(given_names):
+            continue  # too few names: counted, reported below
+        name = given_names[i] if given_names is not None else f"{i:06d}.png"
         cv2.imwrite(str(folder / name), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+        names.append(name)
+    if count == 0:
+        raise ValueError("no images given")
+    if given_names is not None and len(given_names) != count:
+        raise ValueError(f"{len(given_names)} image names for {count} images")
     return folder, names, (w, h)
 
 
@@ -177,18 +216,20 @@ def _quiet_colmap(quiet: bool) -> Iterator[None]:
 
 
 def _mapping_options(
-    num_threads: int, seed: int, min_model_size: int, init_min_tri_angle: float | None
+    num_threads: int, seed: int, min_model_size: int, init_min_tri_angle: float | None, refine_camera: bool
 ) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = num_threads
     opts.random_seed = seed
     opts.min_model_size = min_model_size
-    # Known intrinsics: nothing about the camera is refined.
-    opts.ba_refine_focal_length = False
+    # Known intrinsics: nothing about the camera is refined. Self-calibration: focal length and distortion
+    # are (in bundle adjustment and when the first image registers); the principal point never is, since
+    # short sequences constrain it poorly.
+    opts.ba_refine_focal_length = refine_camera
     opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
-    opts.mapper.abs_pose_refine_focal_length = False
-    opts.mapper.abs_pose_refine_extra_params = False
+    opts.ba_refine_extra_params = refine_camera
+    opts.mapper.abs_pose_refine_focal_length = refine_camera
+    opts.mapper.abs_pose_refine_extra_params = refine_camera
     opts.mapper.num_threads = num_threads
     opts.mapper.random_seed = seed
     opts.triangulation.random_seed = seed
@@ -198,8 +239,8 @@ def _mapping_options(
 
 
 def run_colmap(
-    images: Sequence[np.ndarray] | str | os.PathLike,
-    K: np.ndarray,
+    images: Iterable[np.ndarray] | str | os.PathLike,
+    K: np.ndarray | None,
     work_dir: str | os.PathLike,
     image_names: Sequence[str] | None = None,
     mask: np.ndarray | None = None,
@@ -210,12 +251,18 @@ def run_colmap(
     init_min_tri_angle: float | None = None,
     seed: int = 0,
     verbose: bool = False,
+    camera_model: str | None = None,
 ) -> SfmResult:
     """Reconstruct a sequence with COLMAP (SIFT, sequential matching, incremental mapping).
 
-    images: RGB uint8 ``H,W,3`` frames in order (written to ``work_dir/images``), or a folder of images
-    (read in natural name order, or in the order of ``image_names``). K: 3x3 intrinsics in pixels of the
-    images (pixel centres at integers), used as a fixed PINHOLE camera. mask: optional ``H,W`` field of view
+    images: RGB uint8 ``H,W,3`` frames in order (any iterable, written to ``work_dir/images`` one by one), or
+    a folder of images (read in natural name order, or in the order of ``image_names``). K: 3x3 intrinsics in
+    pixels of the images (pixel centres at integers), used as a fixed PINHOLE camera; or None to
+    self-calibrate one camera of ``camera_model`` (one of SELF_CALIBRATION_MODELS, default SIMPLE_RADIAL):
+    COLMAP starts from its prior (focal 1.2 x the larger image side, principal point at the image centre),
+    and bundle adjustment refines the focal length and distortion but not the principal point; the result's
+    K, camera_params and extra_params hold the estimate. camera_model must be None or PINHOLE when K is
+    given. mask: optional ``H,W`` field of view
     (nonzero = use); features outside it are ignored. overlap: each frame is matched with the next
     ``overlap`` frames. min_model_size: smallest accepted model (default min(10, N // 2, at least 3)).
     init_min_tri_angle: COLMAP's minimum triangulation angle of the initial pair (degrees, default 16).
@@ -225,20 +272,36 @@ def run_colmap(
     When COLMAP makes several models, the one with the most registered frames is returned. Raises SfmError
     with a diagnosis when no frame is registered.
     """
+    self_calibrate = K is None
+    if self_calibrate:
+        camera_model = camera_model or "SIMPLE_RADIAL"
+        if camera_model not in SELF_CALIBRATION_MODELS:
+            raise ValueError(
+                f"camera_model must be {', '.join(SELF_CALIBRATION_MODELS)}, got {camera_model!r}"
+            )
+        params = None
+    else:
+        if camera_model not in (None, "PINHOLE"):
+            raise ValueError(
+                f"a known K is used as a fixed PINHOLE camera, got camera_model {camera_model!r}; "
+                "pass K=None to self-calibrate that model"
+            )
+        camera_model = "PINHOLE"
+        params = _colmap_params(K)
     work_dir = Path(work_dir)
     with _quiet_colmap(not verbose):
         work_dir.mkdir(parents=True, exist_ok=True)
         image_dir, names, (w, h) = _prepare_images(images, work_dir, image_names)
         n = len(names)
-        params = _colmap_params(K)
         database_path = work_dir / "database.db"
         for stale in (database_path, work_dir / "database.db-wal", work_dir / "database.db-shm"):
             stale.unlink(missing_ok=True)
         pycolmap.set_random_seed(seed)
 
         reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "PINHOLE"
-        reader.camera_params = ",".join(f"{p:.10g}" for p in params)
+        reader.camera_model = camera_model
+        if params is not None:  # otherwise COLMAP's prior from the image size
+            reader.camera_params = ",".join(f"{p:.10g}" for p in params)
         if mask is not None:
             mask = np.asarray(mask)
             if mask.shape[:2] != (h, w):
@@ -276,7 +339,7 @@ def run_colmap(
 
         if min_model_size is None:
             min_model_size = max(3, min(10, n // 2))
-        options = _mapping_options(num_threads, seed, min_model_size, init_min_tri_angle)
+        options = _mapping_options(num_threads, seed, min_model_size, init_min_tri_angle, self_calibrate)
         sparse_dir = work_dir / "sparse"
         if sparse_dir.exists():
             shutil.rmtree(sparse_dir)
@@ -294,7 +357,17 @@ def run_colmap(
             logger.warning(
                 "COLMAP split the sequence into %d models of %s frames; using the largest", len(models), sizes
             )
-        result = _result_from_reconstruction(rec, names, K, (w, h), num_models=len(models))
+        result = _result_from_reconstruction(
+            rec, names, K, (w, h), num_models=len(models), self_calibrated=self_calibrate
+        )
+        if self_calibrate:
+            logger.info(
+                "COLMAP self-calibrated %s: fx %.1f fy %.1f (principal point fixed), extra params %s",
+                camera_model,
+                result.K[0, 0],
+                result.K[1, 1],
+                np.round(result.extra_params, 4).tolist(),
+            )
         logger.info(
             "COLMAP registered %d/%d frames, %d points, mean reprojection error %.2f px",
             len(result.registered),
@@ -306,8 +379,17 @@ def run_colmap(
 
 
 def _result_from_reconstruction(
-    rec: pycolmap.Reconstruction, names: list[str], K: np.ndarray, size: tuple[int, int], num_models: int = 1
+    rec: pycolmap.Reconstruction,
+    names: list[str],
+    K: np.ndarray | None,
+    size: tuple[int, int],
+    num_models: int = 1,
+    self_calibrated: bool = False,
 ) -> SfmResult:
+    """The SfmResult of ``rec``; K None takes K from the model's (first) camera."""
+    camera = next(iter(rec.cameras.values()))
+    K = _K_of_camera(camera) if K is None else np.asarray(K, dtype=np.float64)
+    camera_params = np.array(camera.params, dtype=np.float64)
     index_of = {name: i for i, name in enumerate(names)}
     n = len(names)
     point_ids = np.array(sorted(rec.points3D.keys()), dtype=np.int64)
@@ -338,13 +420,17 @@ def _result_from_reconstruction(
         point_ids=point_ids,
         observations=observations,
         reconstruction=rec,
-        K=np.asarray(K, dtype=np.float64),
+        K=K,
         size=size,
         num_models=num_models,
         stats={
             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
             "mean_track_length": float(rec.compute_mean_track_length()) if len(points) else 0.0,
         },
+        camera_model=camera.model_name,
+        camera_params=camera_params,
+        extra_params=camera_params[list(camera.extra_params_idxs())],
+        self_calibrated=self_calibrated,
     )
 
 
@@ -359,15 +445,12 @@ def read_colmap_model(model_dir: str | os.PathLike, image_names: Sequence[str] |
     if rec.num_cameras() == 0:
         raise SfmError(f"{model_dir}: the model has no camera")
     cam = next(iter(rec.cameras.values()))
-    K = np.array(cam.calibration_matrix(), dtype=np.float64)
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
     names = (
         list(image_names)
         if image_names is not None
         else sorted((im.name for im in rec.images.values()), key=_natural_key)
     )
-    return _result_from_reconstruction(rec, names, K, (cam.width, cam.height))
+    return _result_from_reconstruction(rec, names, None, (cam.width, cam.height))
 
 
 def write_colmap_model(

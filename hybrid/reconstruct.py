@@ -52,7 +52,7 @@ import torch
 from geometry.camera import crop_intrinsics, inverse_se3, resize_intrinsics, write_tum
 from geometry.pointcloud import backproject_depth, voxel_downsample, write_ply
 from geometry.posegraph import refine_pose_graph
-from geometry.sfm import write_colmap_model
+from geometry.sfm import SfmError, run_colmap, write_colmap_model
 from geometry.trajectory import absolute_trajectory_error, align_trajectory, path_length
 from hybrid.checkpoint import CheckpointError, load_checkpoint, load_state_strict
 from hybrid.config import ConfigError, TrainConfig, config_from_dict, config_to_dict, make_config
@@ -457,94 +457,60 @@ def estimate_intrinsics(
     length (and the radial term of SIMPLE_RADIAL) refined by bundle adjustment; principal point fixed at the
     image centre. Returns K (3x3, pixels of ``seq``'s frames, pixel centres at integers) and a summary.
 
-    Only the pinhole part is used downstream; a large radial term is reported. Raises ReconstructionError
-    when COLMAP cannot register at least 3 frames.
+    At most ``max_frames`` frames (evenly subsampled) go to COLMAP, shrunk so that their larger side is at
+    most ``max_size`` (``geometry.sfm.run_colmap`` with ``K=None``). Only the pinhole part is used
+    downstream; a large radial term is reported. Raises ReconstructionError when COLMAP cannot register at
+    least 3 frames.
     """
-    import pycolmap
-
-    if camera_model not in ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE"):
-        raise ValueError(
-            f"camera_model must be SIMPLE_RADIAL, PINHOLE or SIMPLE_PINHOLE, got {camera_model!r}"
-        )
-    work = Path(work_dir)
-    image_dir = work / "images"
-    image_dir.mkdir(parents=True, exist_ok=True)
     n = len(seq)
     step = max(1, math.ceil(n / max_frames))
     indices = list(range(0, n, step))
     H, W = seq.size
     s = min(1.0, max_size / max(H, W))
-    size = (max(8, round(W * s)), max(8, round(H * s)))
-    names = []
-    for i in indices:
-        im = seq.image(i)
-        if s < 1.0:
-            im = cv2.resize(im, size, interpolation=cv2.INTER_AREA)
-        names.append(f"{i:06d}.png")
-        cv2.imwrite(str(image_dir / names[-1]), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
-    database = work / "database.db"
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
+    size = (max(8, round(W * s)), max(8, round(H * s)))  # (W, H) of the frames COLMAP sees
+
+    def frames() -> Iterator[np.ndarray]:  # one frame in memory at a time
+        for i in indices:
+            im = seq.image(i)
+            yield cv2.resize(im, size, interpolation=cv2.INTER_AREA) if s < 1.0 else im
+
+    mask = None
     if seq.mask is not None:
-        mask = cv2.resize(seq.mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_NEAREST)
-        cv2.imwrite(str(work / "camera_mask.png"), mask)
-        reader.camera_mask_path = str(work / "camera_mask.png")
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = num_threads
-    extraction.sift.max_num_features = 4096
-    previous = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = 1
+        mask = cv2.resize(seq.mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+    failure = (
+        f"{seq.source or seq.name}: COLMAP self-calibration registered fewer than 3 of {len(indices)} frames "
+        "(too little texture or camera motion); provide intrinsics.txt instead"
+    )
     try:
-        pycolmap.set_random_seed(seed)
-        pycolmap.extract_features(
-            database,
-            image_dir,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=pycolmap.Device.auto,
+        res = run_colmap(
+            frames(),
+            None,
+            work_dir,
+            image_names=[f"{i:06d}.png" for i in indices],
+            mask=mask,
+            num_threads=num_threads,
+            max_num_features=4096,
+            overlap=10,
+            min_model_size=3,
+            init_min_tri_angle=4.0,  # endoscopic motion is slow: small baselines
+            seed=seed,
+            camera_model=camera_model,
         )
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = num_threads
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = 10
-        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing)
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = num_threads
-        opts.random_seed = seed
-        opts.min_model_size = 3
-        opts.ba_refine_focal_length = True
-        opts.ba_refine_extra_params = camera_model == "SIMPLE_RADIAL"
-        opts.ba_refine_principal_point = False  # poorly constrained by short sequences
-        opts.mapper.init_min_tri_angle = 4.0  # endoscopic motion is slow: small baselines
-        sparse = work / "sparse"
-        sparse.mkdir(exist_ok=True)
-        models = pycolmap.incremental_mapping(database, image_dir, sparse, options=opts)
-    finally:
-        pycolmap.logging.minloglevel = previous
-    models = {k: m for k, m in models.items() if m.num_reg_images() >= 3}
-    if not models:
-        raise ReconstructionError(
-            f"{seq.source or seq.name}: COLMAP self-calibration registered fewer than 3 of {len(indices)} frames "
-            "(too little texture or camera motion); provide intrinsics.txt instead"
-        )
-    rec = max(models.values(), key=lambda m: m.num_reg_images())
-    cam = next(iter(rec.cameras.values()))
-    K_small = np.array(cam.calibration_matrix(), dtype=np.float64)
-    K_small[0, 2] -= 0.5  # COLMAP's pixel centres sit at half integers
-    K_small[1, 2] -= 0.5
-    K = resize_intrinsics(K_small, (size[1], size[0]), (H, W))
+    except SfmError as e:
+        raise ReconstructionError(failure) from e
+    if len(res.registered) < 3:
+        raise ReconstructionError(failure)
+    K = resize_intrinsics(res.K, (size[1], size[0]), (H, W))
     info = {
         "method": f"COLMAP self-calibration ({camera_model}, focal refined by bundle adjustment)",
-        "camera_params": [float(v) for v in cam.params],
-        "registered": int(rec.num_reg_images()),
+        "camera_params": [float(v) for v in res.camera_params],
+        "registered": len(res.registered),
         "frames_used": len(indices),
         "colmap_size": list(size),
     }
-    if camera_model == "SIMPLE_RADIAL" and abs(float(cam.params[-1])) > 0.05:
+    if camera_model == "SIMPLE_RADIAL" and abs(float(res.extra_params[0])) > 0.05:
         info["warning"] = (
-            f"radial distortion k1 = {float(cam.params[-1]):.3f} is large; the network assumes undistorted "
+            f"radial distortion k1 = {float(res.extra_params[0]):.3f} is large; the network assumes undistorted "
             "frames, so undistort them first for accurate geometry"
         )
         logger.warning(info["warning"])

@@ -52,6 +52,40 @@ def test_colmap_reconstructs_a_rendered_sequence(strong_surface_sequence, tmp_pa
     assert np.median(np.abs(ratios / np.median(ratios) - 1)) < 0.01
 
 
+@pytest.mark.slow
+def test_colmap_self_calibration_recovers_the_focal_length(strong_surface_sequence, tmp_path):
+    seq = strong_surface_sequence
+    K_true = seq.K
+    h, w = seq.images[0].shape[:2]
+    # a generator: frames are written one at a time
+    res = run_colmap(
+        (im for im in seq.images), None, tmp_path, max_num_features=1024, overlap=5, init_min_tri_angle=8.0
+    )
+    assert res.self_calibrated and res.camera_model == "SIMPLE_RADIAL"
+    assert res.registered_fraction >= 0.9, res.registered
+    # COLMAP starts at focal 1.2 * max(W, H) = 384 px, far from the truth: bundle adjustment moved it there
+    assert res.K[0, 0] == pytest.approx(K_true[0, 0], rel=0.02) and res.K[1, 1] == res.K[0, 0]
+    # principal point fixed at the image centre: (W - 1) / 2 with pixel centres at integers, exactly
+    assert res.K[0, 2] == (w - 1) / 2 and res.K[1, 2] == (h - 1) / 2 and res.K[2].tolist() == [0, 0, 1]
+    cam = next(iter(res.reconstruction.cameras.values()))
+    assert np.array_equal(res.camera_params, cam.params) and res.camera_params[1:3].tolist() == [w / 2, h / 2]
+    assert res.extra_params.shape == (1,) and res.extra_params[0] == res.camera_params[3]
+    assert abs(res.extra_params[0]) < 0.02  # the renderer has no lens distortion
+    ate = absolute_trajectory_error(res.world_from_camera, seq.world_from_camera)
+    assert ate["rmse"] / path_length(seq.world_from_camera[res.registered]) < 0.02, ate
+    # the estimated K (with k1) reprojects the points onto their observations, pixel centres at integers
+    residuals = []
+    for i in res.registered:
+        xy, _ = res.observation_depths(i)
+        T = res.world_from_camera[i]
+        cam_pts = (res.points[res.observations[i][1]] - T[:3, 3]) @ T[:3, :3]
+        uv = cam_pts[:, :2] / cam_pts[:, 2:]
+        uv = uv * (1 + res.extra_params[0] * (uv**2).sum(1, keepdims=True))  # SIMPLE_RADIAL
+        residuals.append(uv * res.K[0, 0] + res.K[:2, 2] - xy)
+    residuals = np.concatenate(residuals)
+    assert np.abs(residuals.mean(0)).max() < 0.1 and np.median(np.linalg.norm(residuals, axis=1)) < 0.5
+
+
 def test_write_colmap_model_round_trip(tmp_path):
     rng = np.random.default_rng(0)
     K = np.array([[250.0, 0.0, 159.5], [0.0, 260.0, 127.0], [0.0, 0.0, 1.0]])
@@ -98,5 +132,11 @@ def test_bad_inputs_are_reported(tmp_path):
     K = np.eye(3)
     with pytest.raises(ValueError, match="RGB uint8"):
         run_colmap([np.zeros((8, 8), np.uint8)], K, tmp_path)
+    with pytest.raises(ValueError, match="camera_model must be"):
+        run_colmap([np.zeros((8, 8, 3), np.uint8)], None, tmp_path, camera_model="OPENCV_FISHEYE")
+    with pytest.raises(ValueError, match="fixed PINHOLE"):
+        run_colmap([np.zeros((8, 8, 3), np.uint8)], K, tmp_path, camera_model="SIMPLE_RADIAL")
+    with pytest.raises(ValueError, match="2 image names for 1 images"):
+        run_colmap([np.zeros((8, 8, 3), np.uint8)], K, tmp_path, image_names=["a.png", "b.png"])
     with pytest.raises(ValueError, match="skew"):
         write_colmap_model(tmp_path, np.array([[1.0, 0.1, 0], [0, 1, 0], [0, 0, 1]]), (8, 8), np.eye(4)[None])
