@@ -19,7 +19,7 @@ install: $(STAMP)
 
 ## make demo: the main job on the embedded default data (a synthetic endoscopy sequence)
 demo: $(STAMP)
-	$(BIN)/python -m hybrid.demo --out $(DEMO_OUT)
+	$(BIN)/python -m hybrid.demo --out $(DEMO_OUT) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 ## make test: the whole test suite (notebooks included)
 test: $(STAMP)

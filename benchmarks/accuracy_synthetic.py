@@ -24,7 +24,7 @@ from hybrid.checkpoint import load_checkpoint, load_state_strict
 from hybrid.config import config_from_dict
 from hybrid.metrics import DEPTH_METRIC_KEYS, evaluate_depth, format_table
 from hybrid.synth import render_sequence
-from hybrid.train import build_student
+from hybrid.train import build_student, build_teacher
 from learning.inference import StreamingDepth
 
 
@@ -45,6 +45,7 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--views", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--teacher", help="also score this single-frame teacher checkpoint (teacher_last.pt)")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "accuracy_synthetic.json"))
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -54,8 +55,15 @@ def main() -> None:
     load_state_strict(trained, ckpt["model"], args.checkpoint)
     torch.manual_seed(0)
     untrained = build_student(cfg).eval()
+    teacher = None
+    if args.teacher:
+        tckpt = load_checkpoint(args.teacher, kind="teacher")
+        teacher = build_teacher(cfg).freeze()
+        load_state_strict(teacher, tckpt["model"], args.teacher)
     size = (cfg.data.width, cfg.data.height)
     gts, preds = [], {"trained": [], "untrained": [], "constant": []}
+    if teacher is not None:
+        preds["teacher (single frame)"] = []
     for i in tqdm(range(args.sequences), desc="held-out sequences"):
         scene = ("lumen", "surface")[i % 2]
         seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=1000 + i)
@@ -64,6 +72,10 @@ def main() -> None:
             preds["trained"] += predict(trained, seq, args.views)
             preds["untrained"] += predict(untrained, seq, args.views)
         preds["constant"] += [np.ones_like(d) for d in seq.depths]
+        if teacher is not None:
+            with torch.no_grad():
+                frames = torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255
+                preds["teacher (single frame)"] += list(teacher.predict_depth(frames)[:, 0].numpy())
     results = {name: evaluate_depth(gts, p, max_depth=150.0) for name, p in preds.items()}
     print(format_table(results, DEPTH_METRIC_KEYS[:7]))
     out = Path(args.out)

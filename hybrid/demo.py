@@ -2,9 +2,12 @@
 
 1. Renders a synthetic endoscopy sequence with ground truth (``hybrid.synth``: a colon-like lumen by
    default) into ``OUT/sequence``, with a report of its frames, depth and trajectory.
-2. Reconstructs it with the multi-frame model (``hybrid.reconstruct``: depth maps, poses refined by gtsam,
-   fused point cloud, COLMAP model) using the shipped checkpoint ``weights/default.pt``.
-3. Evaluates the reconstruction against the ground truth (``hybrid.evaluate``) and prints the table.
+2. Trains the model on that sequence for a few steps (``hybrid.train``, teacher then student, at 128x96),
+   unless ``--checkpoint`` names a trained student (e.g. ``runs/cpu/checkpoints/last.pt`` from the ``cpu``
+   preset). A few steps only show the pipeline working; they do not give good depth.
+3. Reconstructs the sequence with the multi-frame model (``hybrid.reconstruct``: depth maps, poses refined
+   by gtsam, fused point cloud, COLMAP model).
+4. Evaluates the reconstruction against the ground truth (``hybrid.evaluate``) and prints the table.
 
 Everything lands in ``OUT`` (default ``demo_out/``); open ``OUT/sequence_report.html`` and
 ``OUT/reconstruction/report.html``.
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 from pathlib import Path
 
@@ -24,8 +28,24 @@ from hybrid.report import HtmlReport, colorize_depth, image_grid, trajectory_fig
 
 logger = logging.getLogger("hybrid.demo")
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_WEIGHTS = REPO / "weights" / "default.pt"
+DEMO_TRAINING = [
+    "--set",
+    "data.width=128",
+    "--set",
+    "data.height=96",
+    "--set",
+    "model.num_bins=32",
+    "--set",
+    "model.num_keypoints=256",
+    "--set",
+    "optim.lr=2e-4",
+    "--set",
+    "teacher.lr=2e-4",
+    "--set",
+    "log_every=10",
+    "--set",
+    "checkpoint_every=1000",
+]
 
 
 def sequence_report(seq: Sequence, path: Path, title: str) -> Path:
@@ -72,7 +92,10 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=24)
     p.add_argument("--size", default="320x256")
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--checkpoint", default=str(DEFAULT_WEIGHTS))
+    p.add_argument("--checkpoint", help="a trained student checkpoint (default: train one for a few steps)")
+    p.add_argument(
+        "--train-steps", type=int, default=40, help="student steps when training here (default 40)"
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from hybrid.synth import generate_sequence
@@ -95,15 +118,35 @@ def main(argv=None) -> int:
         seq, out / "sequence_report.html", f"Synthetic {args.scene} sequence (seed {args.seed})"
     )
     print(f"rendered {len(seq)} frames to {seq_dir}; report: {report}")
-    try:
-        from hybrid import evaluate, reconstruct
-    except ImportError:  # the reconstruction commands are not part of this checkout
-        return 0
+    from hybrid import evaluate, reconstruct, train
+
+    checkpoint = args.checkpoint
+    if checkpoint is None:
+        run = out / "train"
+        shutil.rmtree(run, ignore_errors=True)  # the demo's own previous run: start afresh
+        steps = max(1, args.train_steps)
+        code = train.main(
+            [
+                "--preset",
+                "smoke",
+                "--data",
+                str(seq_dir),
+                "--out",
+                str(run),
+                *DEMO_TRAINING,
+                "--set",
+                f"optim.max_steps={steps}",
+                "--set",
+                f"teacher.flow_max_steps={max(1, steps // 4)}",
+                "--set",
+                f"teacher.depth_max_steps={max(1, steps // 2)}",
+            ]
+        )
+        if code:
+            return code
+        checkpoint = str(run / "checkpoints" / "last.pt")
     recon = out / "reconstruction"
-    rargs = [str(seq_dir), "--out", str(recon)]
-    if Path(args.checkpoint).exists():
-        rargs += ["--checkpoint", args.checkpoint]
-    code = reconstruct.main(rargs)
+    code = reconstruct.main([str(seq_dir), "--out", str(recon), "--checkpoint", checkpoint, "--overwrite"])
     if code:
         return code
     code = evaluate.main([str(recon), "--gt", str(seq_dir)])
