@@ -38,6 +38,7 @@ __all__ = [
     "feature_intrinsics",
     "DepthNet",
     "MATCHING_STRIDE",
+    "init_disparity_bias",
 ]
 
 log = logging.getLogger(__name__)
@@ -157,6 +158,17 @@ def disp_to_depth(
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     scaled_disp = min_disp + (max_disp - min_disp) * disp
     return scaled_disp, 1.0 / scaled_disp
+
+
+@torch.no_grad()
+def init_disparity_bias(decoder: nn.Module, depth: float, min_depth: float, max_depth: float) -> None:
+    """Set the disparity convs' biases so that zero features decode to ``depth`` (mm)."""
+    min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
+    s = (1.0 / depth - min_disp) / (max_disp - min_disp)
+    bias = float(torch.logit(torch.tensor(s)))
+    for name, module in decoder.convs.items():
+        if name.startswith("dispconv_"):
+            module.conv.bias.fill_(bias)
 
 
 def feature_intrinsics(K: torch.Tensor, stride: int = MATCHING_STRIDE) -> torch.Tensor:

@@ -212,12 +212,15 @@ def min_reprojection_loss(
     valid: torch.Tensor | None = None,
     image_mask: torch.Tensor | None = None,
     alpha: float = 0.85,
+    identity: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Per-pixel photometric loss, minimum over the sources (Monodepth2), for the no-patchmatch ablation.
 
     Args: target ``B,3,H,W``; warped ``B,S,3,H,W`` (sources warped to the target); valid ``B,S,1,H,W`` from
     :func:`geometry.warp.warp_image` or None (an invalid sample counts as +inf, so the other source wins; a
-    pixel with no valid source is dropped); image_mask ``B,1,H,W`` (e.g. the field-of-view mask) or None.
+    pixel with no valid source is dropped); image_mask ``B,1,H,W`` (e.g. the field-of-view mask) or None;
+    identity ``B,S,3,H,W``: the unwarped sources for Monodepth2's auto-mask (pixels that an unwarped source
+    matches better than every warped one are dropped: a paused camera, texture moving with it).
     Returns a scalar.
     """
     if (
@@ -238,6 +241,13 @@ def min_reprojection_loss(
         errors = errors.masked_fill(valid <= 0.5, float("inf"))
     best = errors.min(dim=1).values  # B,1,H,W
     keep = torch.isfinite(best).to(target.dtype)
+    if identity is not None:
+        if identity.shape != warped.shape:
+            raise ValueError(f"identity must be {tuple(warped.shape)}, got {tuple(identity.shape)}")
+        with torch.no_grad():
+            ident = photometric_error(identity.reshape(B * S, C, H, W), target.repeat_interleave(S, 0), alpha)
+            ident = ident.reshape(B, S, 1, H, W).min(dim=1).values
+        keep = keep * (best < ident).to(target.dtype)
     if image_mask is not None:
         keep = keep * _check_mask(image_mask, keep, "image_mask")
     return _masked_mean(torch.where(keep > 0, best, torch.zeros_like(best)), keep)

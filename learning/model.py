@@ -20,7 +20,7 @@ from torch import nn
 
 from geometry.warp import warp_image
 from learning.appearance import AppearanceSimulator
-from learning.depth_net import DepthNet
+from learning.depth_net import DepthNet, init_disparity_bias
 from learning.losses import (
     Ablation,
     LossWeights,
@@ -33,18 +33,7 @@ from learning.losses import (
 from learning.patchmatch import LearnablePatchmatch, patch_photometric_loss
 from learning.pose_net import PoseNet
 
-__all__ = ["ModelSettings", "MultiFrameDepthModel", "init_disparity_bias"]
-
-
-@torch.no_grad()
-def init_disparity_bias(decoder: nn.Module, depth: float, min_depth: float, max_depth: float) -> None:
-    """Set the disparity convs' biases so that zero features decode to ``depth`` (mm)."""
-    min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
-    s = (1.0 / depth - min_disp) / (max_disp - min_disp)
-    bias = float(torch.logit(torch.tensor(s)))
-    for name, module in decoder.convs.items():
-        if name.startswith("dispconv_"):
-            module.conv.bias.fill_(bias)
+__all__ = ["ModelSettings", "MultiFrameDepthModel"]
 
 
 @dataclass(frozen=True)
@@ -164,6 +153,7 @@ class MultiFrameDepthModel(nn.Module):
         if mode != "pixel":
             support = self.patchmatch(outputs["penultimate"], batch["keypoints_xy"])
         losses = []
+        identity_kp = None  # the unwarped sources' patch error does not depend on depth: once for all scales
         for s in scales:
             depth = outputs[("depth", s)]
             if mode == "pixel":
@@ -174,24 +164,30 @@ class MultiFrameDepthModel(nn.Module):
                     )
                 )
                 losses.append(
-                    min_reprojection_loss(target, torch.stack(warped, 1), torch.stack(valid, 1), mask)
+                    min_reprojection_loss(
+                        target, torch.stack(warped, 1), torch.stack(valid, 1), mask, identity=sources
+                    )
                 )
-            else:
-                loss, _ = patch_photometric_loss(
-                    target,
-                    sources,
-                    depth,
-                    src_from_tgt,
-                    K,
-                    batch["keypoints_xy"],
-                    batch["keypoints_valid"],
-                    support,
-                    image_mask=mask,
-                    # The fixed pattern is P2Net's PM (support pixels projected with the centre's depth);
-                    # the learnable one projects the centre with every support pixel's depth (paper Eq. 6-8).
-                    projection="centre" if mode == "learnable" else "support",
+                continue
+            # The fixed pattern is P2Net's PM (support pixels projected with the centre's depth); the
+            # learnable one projects the centre with every support pixel's depth (paper Eq. 6-8).
+            projection = "centre" if mode == "learnable" else "support"
+            kp = (batch["keypoints_xy"], batch["keypoints_valid"], support)
+            _, per_kp = patch_photometric_loss(
+                target, sources, depth, src_from_tgt, K, *kp, image_mask=mask, projection=projection
+            )
+            if identity_kp is None:
+                # Monodepth2's auto-mask, per keypoint: keypoints that the unwarped sources (identity pose)
+                # already match better are dropped, or depth collapses to infinity on paused frames.
+                eye = torch.eye(4, dtype=src_from_tgt.dtype, device=src_from_tgt.device).expand_as(
+                    src_from_tgt
                 )
-                losses.append(loss)
+                with torch.no_grad():
+                    _, identity_kp = patch_photometric_loss(
+                        target, sources, depth, eye, K, *kp, image_mask=mask, projection=projection
+                    )
+            keep = (batch["keypoints_valid"] & (per_kp < identity_kp)).to(per_kp.dtype)
+            losses.append((per_kp * keep).sum() / keep.sum().clamp(min=1.0))
         return torch.stack(losses).mean()
 
     def training_losses(

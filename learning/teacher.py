@@ -42,7 +42,7 @@ from torch import nn
 from geometry.camera import pixel_grid
 from geometry.photometric import edge_aware_smoothness, photometric_error
 from geometry.warp import pixels_to_grid, warp_image
-from learning.depth_net import Conv3x3, ConvBlock, DepthDecoder, disp_to_depth
+from learning.depth_net import Conv3x3, ConvBlock, DepthDecoder, disp_to_depth, init_disparity_bias
 from learning.pose_net import PoseNet
 from learning.resnet import ResNetEncoder
 
@@ -308,6 +308,13 @@ class AFTeacher(nn.Module):
         self.occlusion_threshold = float(occlusion_threshold)
         self.depth_encoder = ResNetEncoder(num_input_images=1, pretrained_path=pretrained_path)
         self.depth_decoder = DepthDecoder(self.depth_encoder.num_ch_enc, scales=self.scales)
+        # Start at a plausible endoscopic depth (40 mm) rather than sigmoid(0) ~ 2 * min_depth.
+        init_disparity_bias(
+            self.depth_decoder,
+            min(max(40.0, 2 * self.min_depth), self.max_depth / 2),
+            self.min_depth,
+            self.max_depth,
+        )
         self.pose_net = PoseNet(pretrained_path=pretrained_path, translation_scale=translation_scale)
         self.flow_net = FlowNet(self.scales, pretrained_path=pretrained_path)
         self.appearance_net = AppearanceFlowNet(self.scales, pretrained_path=pretrained_path)
@@ -502,8 +509,12 @@ class AFTeacher(nn.Module):
                 warped, _ = warp_image(source, outputs[("depth", s)], src_from_tgt, K)
                 residual = _upsample(residuals[s], tuple(target.shape[-2:]))
                 refined = self._refine(target, residual, occlusion)
+                reprojection = photometric_error(warped, refined)
+                # Monodepth2's auto-mask: drop pixels that the unwarped source already explains better
+                # (paused camera, texture moving with it); otherwise depth collapses to infinity there.
+                automask = (reprojection < photometric_error(source, refined)).to(occlusion.dtype).detach()
                 terms["reprojection"] = terms["reprojection"] + _masked_mean(
-                    photometric_error(warped, refined), occlusion
+                    reprojection, occlusion * automask
                 )
                 constraint = (refined - registered).abs().mean(1, keepdim=True)
                 terms["transform_constraint"] = terms["transform_constraint"] + _masked_mean(

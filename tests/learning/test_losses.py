@@ -224,3 +224,16 @@ def test_ablation_rows_and_photometric_modes():
         Ablation(fixed_patchmatch=True)
     with pytest.raises(ValueError):
         Ablation.table3(6)
+
+
+def test_min_reprojection_auto_mask_drops_pixels_the_unwarped_source_explains():
+    torch.manual_seed(0)
+    target = torch.rand(1, 3, 16, 16)
+    good = target.clone()
+    good[..., :8] = torch.rand(1, 3, 16, 8)  # left half: the warp is wrong there
+    unwarped = torch.rand(1, 3, 16, 16)
+    unwarped[..., :8] = target[..., :8]  # ... and the unwarped source matches it (a static region)
+    plain = min_reprojection_loss(target, good[:, None])
+    masked = min_reprojection_loss(target, good[:, None], identity=unwarped[:, None])
+    assert plain > 0.05
+    assert masked < 0.2 * plain  # only the right half, where the warp is right, is left
