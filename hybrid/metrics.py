@@ -134,6 +134,20 @@ def summarize(per_frame: Mapping[str, Sequence[float] | np.ndarray]) -> dict[str
     return out
 
 
+def _aggregate(per_frame: dict, ratios: list, used: list, n_skipped: int, return_per_frame: bool) -> dict:
+    """The metrics.json-shaped summary of per-frame errors and median-scaling ratios."""
+    out: dict = summarize(per_frame)
+    out["n_frames"] = len(used)
+    out["n_skipped"] = n_skipped
+    r = np.asarray(ratios)
+    # Monodepth2 prints these: a large spread means the network's scale drifts between frames.
+    out["scale_ratio"] = {"median": float(np.median(r)), "std": float(np.std(r / np.median(r)))}
+    if return_per_frame:
+        out["per_frame"] = per_frame
+        out["frame_index"] = used
+    return out
+
+
 def evaluate_depth(
     gts: Iterable[np.ndarray],
     preds: Iterable[np.ndarray],
@@ -174,16 +188,7 @@ def evaluate_depth(
         used.append(i)
     if not used:
         raise ValueError(f"no frame has valid ground-truth depth in ({min_depth}, {max_depth})")
-    out: dict = summarize(per_frame)
-    out["n_frames"] = len(used)
-    out["n_skipped"] = n_skipped
-    r = np.asarray(ratios)
-    # Monodepth2 prints these: a large spread means the network's scale drifts between frames.
-    out["scale_ratio"] = {"median": float(np.median(r)), "std": float(np.std(r / np.median(r)))}
-    if return_per_frame:
-        out["per_frame"] = per_frame
-        out["frame_index"] = used
-    return out
+    return _aggregate(per_frame, ratios, used, n_skipped, return_per_frame)
 
 
 def resize_prediction(pred_depth: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
@@ -260,15 +265,7 @@ def sparse_depth_agreement(
         used.append(i)
     if not used:
         raise ValueError(f"no frame has {min_points} or more sparse points inside the image")
-    out: dict = summarize(per_frame)
-    out["n_frames"] = len(used)
-    out["n_skipped"] = len(pred_depths) - len(used)
-    r = np.asarray(ratios)
-    out["scale_ratio"] = {"median": float(np.median(r)), "std": float(np.std(r / np.median(r)))}
-    if return_per_frame:
-        out["per_frame"] = per_frame
-        out["frame_index"] = used
-    return out
+    return _aggregate(per_frame, ratios, used, len(pred_depths) - len(used), return_per_frame)
 
 
 def _fmt(x: float, digits: int) -> str:
