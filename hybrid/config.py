@@ -60,6 +60,10 @@ class LossConfig:
     cross_teaching: float = 0.02  # lambda_2
     self_teaching: float = 0.002  # lambda_3
     smoothness: float = 1e-4  # lambda_4: edge-aware smoothness on mean-normalised inverse depth
+    # Not in the paper: the batch's typical depth is pulled back when it leaves this band (0 = off), so the
+    # free monocular scale cannot drift onto the decoder's sigmoid ends (learning.losses.scale_band_loss).
+    scale_band: float = 0.1
+    scale_band_mm: tuple[float, float] = (20.0, 80.0)
     ssim_alpha: float = 0.85
 
 
@@ -81,6 +85,7 @@ class DataConfig:
     static_prob: float = 0.25  # ManyDepth: lookup frames replaced by the target (static camera)
     zero_cv_prob: float = 0.25  # ManyDepth: cost volume zeroed
     color_aug: bool = True
+    frame_step_max: int = 1  # frames t-k, t, t+k with k drawn from 1..frame_step_max (more parallax)
     # Synthetic training data generated on the fly when --data names "synthetic[:scene]" (see hybrid.train).
     synth_frames: int = 40
     synth_sequences: int = 4
@@ -135,7 +140,8 @@ def _paper() -> TrainConfig:
 def _cpu() -> TrainConfig:
     # Small enough to learn something real in about an hour on 2 cores: 128x96, batch 4, 32 bins.
     cfg = TrainConfig(preset="cpu")
-    cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6)
+    # Frame steps up to 3: at ~1 mm per frame the far lumen shows < 0.5 px of parallax at 128x96.
+    cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6, frame_step_max=3)
     cfg.model = ModelConfig(num_bins=32, num_keypoints=384)
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(flow_max_steps=100, depth_max_steps=300, lr=2e-4, batch_size=4)
@@ -280,6 +286,11 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise ConfigError(f"{source}: need 0 < model.min_depth < model.max_depth")
     if cfg.data.width % 32 or cfg.data.height % 32:
         raise ConfigError(f"{source}: data.width and data.height must be multiples of 32")
+    lo, hi = cfg.loss.scale_band_mm
+    if not 0 < lo <= hi:
+        raise ConfigError(f"{source}: need 0 < loss.scale_band_mm[0] <= loss.scale_band_mm[1]")
+    if cfg.data.frame_step_max < 1:
+        raise ConfigError(f"{source}: data.frame_step_max must be >= 1")
     if cfg.optim.batch_size < 1:
         raise ConfigError(f"{source}: optim.batch_size must be >= 1")
 

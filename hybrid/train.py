@@ -133,6 +133,7 @@ def ablation_of(cfg: TrainConfig) -> Ablation:
         fixed_patchmatch=a.patch == "fixed",
         cross_teaching=a.cross_teaching,
         self_teaching=a.self_teaching,
+        scale_band=cfg.loss.scale_band > 0,
     )
 
 
@@ -152,6 +153,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             correlation_window=m.correlation_window,
             cost_volume_chunk=m.cost_volume_chunk or None,
             translation_scale=m.translation_scale,
+            scale_band=tuple(cfg.loss.scale_band_mm),
             ablation=ablation_of(cfg),
         )
     )
@@ -482,6 +484,7 @@ def train_student(
         cross_teaching=lw.cross_teaching,
         self_teaching=lw.self_teaching,
         smoothness=lw.smoothness,
+        scale_band=lw.scale_band,
     )
     step_module = _StudentStep(model, teacher if cfg.ablation.cross_teaching else None, weights)
     spe = loop.steps_per_epoch(cfg.optim.batch_size)
@@ -562,6 +565,7 @@ def main(argv=None) -> int:
             color_aug=cfg.data.color_aug,
             num_keypoints=cfg.model.num_keypoints if cfg.ablation.patch != "pixel" else 0,
             seed=cfg.seed,
+            frame_step_max=cfg.data.frame_step_max,
         )
         if d.main:
             run_dir.mkdir(parents=True, exist_ok=True)

@@ -27,6 +27,7 @@ __all__ = [
     "cross_teaching_loss",
     "self_teaching_loss",
     "smoothness_loss",
+    "scale_band_loss",
     "min_reprojection_loss",
     "total_loss",
 ]
@@ -35,7 +36,7 @@ logger = logging.getLogger(__name__)
 
 _EPS = 1e-7
 
-TERM_NAMES = ("patch", "cross_teaching", "self_teaching", "smoothness")
+TERM_NAMES = ("patch", "cross_teaching", "self_teaching", "smoothness", "scale_band")
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,7 @@ class LossWeights:
     cross_teaching: float = 0.02
     self_teaching: float = 0.002
     smoothness: float = 1e-4
+    scale_band: float = 0.1  # not in the paper: keeps the depth scale (a free gauge) off the sigmoid's ends
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,7 @@ class Ablation:
     - ``fixed_patchmatch``: patch photometric loss with the fixed 3x3 pattern instead (needs LPM off).
     - with both off, the photometric term is the per-pixel :func:`min_reprojection_loss`.
     - ``cross_teaching`` / ``self_teaching`` / ``smoothness``: whether those terms enter the total.
+    - ``scale_band``: the gauge term :func:`scale_band_loss` (not one of the paper's components).
     """
 
     cost_volume: bool = True
@@ -65,6 +68,7 @@ class Ablation:
     self_teaching: bool = True
     fixed_patchmatch: bool = False
     smoothness: bool = True
+    scale_band: bool = True
 
     def __post_init__(self) -> None:
         if self.learnable_patchmatch and self.fixed_patchmatch:
@@ -86,6 +90,7 @@ class Ablation:
             "cross_teaching": self.cross_teaching,
             "self_teaching": self.self_teaching,
             "smoothness": self.smoothness,
+            "scale_band": self.scale_band,
         }
         return tuple(name for name in TERM_NAMES if on[name])
 
@@ -204,6 +209,34 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     if image.shape[-2:] != disp.shape[-2:]:
         image = torch.nn.functional.interpolate(image, size=disp.shape[-2:], mode="area")
     return edge_aware_smoothness(disp, image)
+
+
+def scale_band_loss(
+    depth: torch.Tensor, band: tuple[float, float], mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Gauge term: squared log-distance of the batch's typical depth from the band ``[lo, hi]`` (mm).
+
+    Monocular self-supervision fixes depth and pose translation only up to one common scale, and nothing in
+    the paper's losses holds that scale: on CPU runs it drifted until the decoder's sigmoid saturated at one
+    end (300 mm, then 0.8 mm), which flattens the depth maps. This term is zero while the mean over the batch
+    of each image's log median depth lies inside the band, so it never biases a plausible scale or the
+    frames' depths relative to each other; outside, it pulls the whole batch back.
+    Args: depth ``B,1,H,W`` (mm, positive); band (lo, hi) with 0 < lo <= hi; mask ``B,1,H,W`` or None.
+    Returns a scalar.
+    """
+    _check_depth("depth", depth)
+    lo, hi = band
+    if not 0 < lo <= hi:
+        raise ValueError(f"scale band must satisfy 0 < lo <= hi, got {band}")
+    valid = _check_mask(mask, depth)
+    medians = _masked_median(depth.clamp(min=_EPS).log(), valid)
+    medians = medians[torch.isfinite(medians)]
+    if medians.numel() == 0:
+        return depth.sum() * 0.0
+    typical = medians.mean()
+    log_lo, log_hi = float(torch.tensor(lo).log()), float(torch.tensor(hi).log())
+    outside = torch.relu(log_lo - typical) + torch.relu(typical - log_hi)
+    return outside.square()
 
 
 def min_reprojection_loss(

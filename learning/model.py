@@ -1,7 +1,7 @@
 """The paper's multi-frame model and its training step, written as a pipeline.
 
 predict poses -> build the cost volume -> predict depth -> synthesise views (patch / pixel photometric
-loss) -> cross-teaching against the frozen single-frame teacher -> self-teaching against the depth from
+loss) -> gauge term on the depth scale -> cross-teaching against the frozen single-frame teacher -> self-teaching against the depth from
 appearance-simulated frames -> smoothness -> weighted total.
 
 The batch layout is the one of ``hybrid.data.samples.TripletDataset`` (collated): ``images`` /
@@ -26,6 +26,7 @@ from learning.losses import (
     LossWeights,
     cross_teaching_loss,
     min_reprojection_loss,
+    scale_band_loss,
     self_teaching_loss,
     smoothness_loss,
     total_loss,
@@ -52,6 +53,7 @@ class ModelSettings:
     correlation_window: int = 9
     cost_volume_chunk: int | None = None  # None: sized automatically
     translation_scale: float = 100.0
+    scale_band: tuple[float, float] = (20.0, 80.0)  # mm: where the gauge term lets the depth scale roam
     ablation: Ablation = field(default_factory=Ablation)
 
 
@@ -216,6 +218,8 @@ class MultiFrameDepthModel(nn.Module):
             terms["smoothness"] = sum(
                 smoothness_loss(outputs[("disp", s)], target) / (2**s) for s in self.depth_net.scales
             )
+        if ablation.scale_band:
+            terms["scale_band"] = scale_band_loss(outputs["depth"], self.settings.scale_band, mask)
         if ablation.cross_teaching:
             if teacher is None:
                 raise ValueError(

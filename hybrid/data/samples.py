@@ -54,6 +54,10 @@ class TripletDataset(Dataset):
         color_aug: apply :func:`color_jitter` to the network inputs.
         num_keypoints: DSO keypoints per target (0 disables).
         seed: the base of the per-sample random draws; ``set_epoch`` changes them between epochs.
+        frame_step_max: each sample uses frames t-k, t, t+k (and lookups t-2k, ...) with k drawn uniformly
+            from 1..frame_step_max, shrunk where the sequence ends. Forward motion in a lumen gives little
+            parallax per frame near the far centre; wider steps multiply the depth signal there (the model
+            only sees the offsets' signs, so the step needs no other change).
     """
 
     def __init__(
@@ -68,7 +72,10 @@ class TripletDataset(Dataset):
         num_keypoints: int = 1024,
         seed: int = 0,
         cache: bool = True,
+        frame_step_max: int = 1,
     ):
+        if frame_step_max < 1:
+            raise ValueError(f"frame_step_max must be >= 1, got {frame_step_max}")
         if not sequences:
             raise SequenceError("no training sequences given")
         self.sequences = []
@@ -85,6 +92,7 @@ class TripletDataset(Dataset):
         self.color_aug = color_aug
         self.num_keypoints = num_keypoints
         self.seed = seed
+        self.frame_step_max = frame_step_max
         self.epoch = 0
         self.index = [(s, t) for s, seq in enumerate(self.sequences) for t in range(1, len(seq) - 1)]
         self.offsets = [0, -1, 1] + [-k for k in range(2, num_lookup + 1)]
@@ -105,13 +113,22 @@ class TripletDataset(Dataset):
             self._cache[key] = im
         return im
 
+    def frame_step(self, i: int, t: int, length: int) -> int:
+        """The frame step of sample ``i`` (target ``t`` of a ``length``-frame sequence) this epoch."""
+        if self.frame_step_max == 1:
+            return 1
+        # Its own stream, so the other per-sample draws stay those of a step-1 dataset.
+        k = int(np.random.default_rng([self.seed, self.epoch, i, 1]).integers(1, self.frame_step_max + 1))
+        return max(1, min(k, t, length - 1 - t))
+
     def __getitem__(self, i: int) -> dict:
         s, t = self.index[i]
         seq = self.sequences[s]
         rng = np.random.default_rng([self.seed, self.epoch, i])
+        step = self.frame_step(i, t, len(seq))
         frames, valid = [], []
         for off in self.offsets:
-            j = t + off
+            j = t + off * step
             ok = 0 <= j < len(seq)
             frames.append(self._frame(s, j if ok else t))
             valid.append(ok)
@@ -132,6 +149,7 @@ class TripletDataset(Dataset):
             "K": torch.from_numpy(seq.K.astype(np.float32)),
             "mask": mask,
             "index": torch.tensor(i),
+            "frame_step": torch.tensor(step),
         }
         # ManyDepth draws the zero-cost-volume augmentation only for non-static samples.
         if not sample["static"]:

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -9,6 +11,7 @@ from learning.losses import (
     cross_teaching_loss,
     median_align,
     min_reprojection_loss,
+    scale_band_loss,
     self_teaching_loss,
     smoothness_loss,
     total_loss,
@@ -168,24 +171,26 @@ def _terms():
         "cross_teaching": torch.tensor(0.3, requires_grad=True),
         "self_teaching": torch.tensor(0.2, requires_grad=True),
         "smoothness": torch.tensor(1.5, requires_grad=True),
+        "scale_band": torch.tensor(0.5, requires_grad=True),
     }
 
 
 def test_total_matches_hand_sum_with_paper_weights():
     terms = _terms()
     total, log = total_loss(terms, LossWeights(), Ablation())
-    expected = 1.0 * 0.7 + 0.02 * 0.3 + 0.002 * 0.2 + 1e-4 * 1.5
+    expected = 1.0 * 0.7 + 0.02 * 0.3 + 0.002 * 0.2 + 1e-4 * 1.5 + 0.1 * 0.5
     assert total.item() == pytest.approx(expected, rel=1e-6)
     assert log["total"] == pytest.approx(expected, rel=1e-6)
     assert log["cross_teaching"] == pytest.approx(0.3)
     total.backward()
     assert terms["self_teaching"].grad.item() == pytest.approx(0.002)
     assert terms["smoothness"].grad.item() == pytest.approx(1e-4)
+    assert terms["scale_band"].grad.item() == pytest.approx(0.1)
 
 
 def test_switched_off_terms_contribute_nothing_and_need_not_be_present():
     terms = _terms()
-    ablation = Ablation(cross_teaching=False, self_teaching=False)
+    ablation = Ablation(cross_teaching=False, self_teaching=False, scale_band=False)
     total, log = total_loss(terms, LossWeights(), ablation)
     assert total.item() == pytest.approx(0.7 + 1e-4 * 1.5, rel=1e-6)
     assert "cross_teaching" not in log and "self_teaching" not in log
@@ -195,7 +200,9 @@ def test_switched_off_terms_contribute_nothing_and_need_not_be_present():
     total2, _ = total_loss(only, LossWeights(smoothness=0.5), ablation)
     assert total2.item() == pytest.approx(2.5)
     total3, _ = total_loss(
-        {"patch": torch.tensor(2.0)}, LossWeights(), Ablation(False, False, False, False, smoothness=False)
+        {"patch": torch.tensor(2.0)},
+        LossWeights(),
+        Ablation(False, False, False, False, smoothness=False, scale_band=False),
     )
     assert total3.item() == 2.0
 
@@ -215,15 +222,39 @@ def test_ablation_rows_and_photometric_modes():
     assert Ablation.table3(5) == Ablation()
     row1 = Ablation.table3(1)
     assert not row1.cost_volume and row1.photometric_mode == "pixel"
-    assert row1.enabled_terms() == ("patch", "smoothness")
+    assert row1.enabled_terms() == ("patch", "smoothness", "scale_band")
     assert Ablation.table3(3).photometric_mode == "learnable"
-    assert Ablation.table3(4).enabled_terms() == ("patch", "cross_teaching", "smoothness")
+    assert Ablation.table3(4).enabled_terms() == ("patch", "cross_teaching", "smoothness", "scale_band")
     assert Ablation(learnable_patchmatch=False, fixed_patchmatch=True).photometric_mode == "fixed"
     assert Ablation().enabled_terms() == TERM_NAMES
     with pytest.raises(ValueError):
         Ablation(fixed_patchmatch=True)
     with pytest.raises(ValueError):
         Ablation.table3(6)
+
+
+def test_scale_band_is_zero_inside_and_squared_log_distance_outside():
+    depth = torch.full((2, 1, 4, 5), 40.0)
+    assert scale_band_loss(depth, (20.0, 80.0)).item() == 0.0
+    # Medians 10 and 40 mm: mean log median = log 20, on the band's edge.
+    depth[0] = 10.0
+    assert scale_band_loss(depth, (20.0, 80.0)).item() == pytest.approx(0.0, abs=1e-10)
+    depth[1] = 10.0
+    assert scale_band_loss(depth, (20.0, 80.0)).item() == pytest.approx(math.log(2) ** 2, rel=1e-5)
+    far = torch.full((1, 1, 4, 5), 320.0, requires_grad=True)
+    loss = scale_band_loss(far, (20.0, 80.0))
+    assert loss.item() == pytest.approx(math.log(4) ** 2, rel=1e-5)
+    loss.backward()
+    assert far.grad.sum().item() > 0  # gradient descent lowers the depth
+    # Pixels outside the mask do not move the median.
+    masked = torch.full((1, 1, 4, 5), 40.0)
+    masked[..., :3] = 1000.0
+    mask = torch.ones_like(masked)
+    mask[..., :3] = 0
+    assert scale_band_loss(masked, (20.0, 80.0), mask).item() == 0.0
+    assert scale_band_loss(masked, (20.0, 80.0)).item() > 0.0
+    with pytest.raises(ValueError, match="band"):
+        scale_band_loss(depth, (80.0, 20.0))
 
 
 def test_min_reprojection_auto_mask_drops_pixels_the_unwarped_source_explains():
