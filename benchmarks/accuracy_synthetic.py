@@ -61,13 +61,14 @@ def main() -> None:
         teacher = build_teacher(cfg).freeze()
         load_state_strict(teacher, tckpt["model"], args.teacher)
     size = (cfg.data.width, cfg.data.height)
-    gts, preds = [], {"trained": [], "untrained": [], "constant": []}
+    gts, scenes, preds = [], [], {"trained": [], "untrained": [], "constant": []}
     if teacher is not None:
         preds["teacher (single frame)"] = []
     for i in tqdm(range(args.sequences), desc="held-out sequences"):
         scene = ("lumen", "surface")[i % 2]
         seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=1000 + i)
         gts += list(seq.depths)
+        scenes += [scene] * len(seq.depths)
         with torch.no_grad():
             preds["trained"] += predict(trained, seq, args.views)
             preds["untrained"] += predict(untrained, seq, args.views)
@@ -78,6 +79,16 @@ def main() -> None:
                 preds["teacher (single frame)"] += list(teacher.predict_depth(frames)[:, 0].numpy())
     results = {name: evaluate_depth(gts, p, max_depth=150.0) for name, p in preds.items()}
     print(format_table(results, DEPTH_METRIC_KEYS[:7]))
+    by_scene = {}
+    for scene in ("lumen", "surface"):
+        idx = [i for i, s in enumerate(scenes) if s == scene]
+        if idx:
+            by_scene[scene] = {
+                name: evaluate_depth([gts[i] for i in idx], [p[i] for i in idx], max_depth=150.0)
+                for name, p in preds.items()
+            }
+            print(f"\n{scene} sequences only ({len(idx)} frames)")
+            print(format_table(by_scene[scene], DEPTH_METRIC_KEYS[:3]))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
 
@@ -98,6 +109,7 @@ def main() -> None:
                 "frames": args.frames,
                 "size": list(size),
                 "results": plain(results),
+                "by_scene": plain(by_scene),
             },
             indent=2,
         )

@@ -115,6 +115,7 @@ class TeacherConfig:
     depth_max_steps: int = 0
     lr: float = 1e-4
     batch_size: int = 12
+    frame_step_max: int = 1  # the teacher's own data.frame_step_max
 
 
 @dataclass
@@ -289,8 +290,8 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     lo, hi = cfg.loss.scale_band_mm
     if not 0 < lo <= hi:
         raise ConfigError(f"{source}: need 0 < loss.scale_band_mm[0] <= loss.scale_band_mm[1]")
-    if cfg.data.frame_step_max < 1:
-        raise ConfigError(f"{source}: data.frame_step_max must be >= 1")
+    if cfg.data.frame_step_max < 1 or cfg.teacher.frame_step_max < 1:
+        raise ConfigError(f"{source}: data.frame_step_max and teacher.frame_step_max must be >= 1")
     if cfg.optim.batch_size < 1:
         raise ConfigError(f"{source}: optim.batch_size must be >= 1")
 

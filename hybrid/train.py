@@ -42,7 +42,7 @@ from hybrid.data.samples import TripletDataset
 from hybrid.data.sequence import Sequence, SequenceError, read_sequence
 from learning.losses import Ablation, LossWeights
 from learning.model import ModelSettings, MultiFrameDepthModel
-from learning.teacher import AFTeacher
+from learning.teacher import AFTeacher, TeacherLossWeights
 
 logger = logging.getLogger("hybrid.train")
 
@@ -166,6 +166,9 @@ def build_teacher(cfg: TrainConfig) -> AFTeacher:
         max_depth=m.max_depth,
         translation_scale=m.translation_scale,
         pretrained_path=m.pretrained_path or None,
+        loss_weights=TeacherLossWeights(
+            scale_band=cfg.loss.scale_band, scale_band_mm=tuple(cfg.loss.scale_band_mm)
+        ),
     )
 
 
@@ -396,7 +399,7 @@ class Loop:
             done = step + 1
             if self.d.main:
                 rate = (done - start) / max(time.perf_counter() - t0, 1e-9)
-                bar.set_postfix(loss=f"{float(loss):.4f}", it_s=f"{rate:.2f}")
+                bar.set_postfix(loss=f"{loss.item():.4f}", it_s=f"{rate:.2f}")
                 bar.update(1)
             if done % cfg.log_every == 0 or done == total_steps:
                 self.log(
@@ -436,6 +439,7 @@ def train_teacher(loop: Loop, cfg: TrainConfig, resume: bool) -> AFTeacher:
         ckpt = load_checkpoint(last, kind="teacher")
         load_state_strict(teacher, ckpt["model"], last)
     step_module = _TeacherStep(teacher)
+    loop.dataset.frame_step_max = tc.frame_step_max
     for stage, first, stop in (("flow", 0, flow_steps), ("depth", flow_steps, total)):
         if ckpt is not None and int(ckpt["step"]) >= stop:
             continue
@@ -487,6 +491,7 @@ def train_student(
         scale_band=lw.scale_band,
     )
     step_module = _StudentStep(model, teacher if cfg.ablation.cross_teaching else None, weights)
+    loop.dataset.frame_step_max = cfg.data.frame_step_max
     spe = loop.steps_per_epoch(cfg.optim.batch_size)
     total = _total_steps(cfg.optim.epochs, cfg.optim.max_steps, spe)
 

@@ -43,6 +43,7 @@ from geometry.camera import pixel_grid
 from geometry.photometric import edge_aware_smoothness, photometric_error
 from geometry.warp import pixels_to_grid, warp_image
 from learning.depth_net import Conv3x3, ConvBlock, DepthDecoder, disp_to_depth, init_disparity_bias
+from learning.losses import scale_band_loss
 from learning.pose_net import PoseNet
 from learning.resnet import ResNetEncoder
 
@@ -73,6 +74,10 @@ class TeacherLossWeights:
     transform_constraint: float = 0.01
     transform_smoothness: float = 0.01
     disparity_smoothness: float = 1e-4
+    # Not in AF-SfMLearner: the gauge term of learning.losses.scale_band_loss (0 = off). Without it, a cpu
+    # run with frame steps up to 3 saturated at max_depth (300 mm) everywhere within 300 depth steps.
+    scale_band: float = 0.1
+    scale_band_mm: tuple[float, float] = (20.0, 80.0)
 
 
 class FieldDecoder(nn.Module):
@@ -537,6 +542,9 @@ class AFTeacher(nn.Module):
             + w.transform_smoothness * terms["transform_smoothness"]
             + w.disparity_smoothness * disparity_smoothness
         )
+        if w.scale_band > 0:
+            terms["scale_band"] = scale_band_loss(outputs[("depth", self.scales[0])], w.scale_band_mm, mask)
+            total = total + w.scale_band * terms["scale_band"]
         log = {k: float(t.detach()) for k, t in terms.items()}
         log["total"] = float(total.detach())
         return total, log

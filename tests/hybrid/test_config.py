@@ -41,6 +41,8 @@ def test_toml_round_trip():
         ("ablation.patch=best", "ablation.patch"),
         ("data.width=100", "multiples of 32"),
         ("lossweights", "key=value"),
+        ("data.frame_step_max=0", "frame_step_max"),
+        ("loss.scale_band_mm=(80, 20)", "scale_band_mm"),
     ],
 )
 def test_bad_overrides_are_clear(override, message):

@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -211,3 +212,41 @@ def test_checkpoint_of_another_model_is_refused(tmp_path, capsys):
         ]
     )
     assert code == 2 and "do not fit this model" in capsys.readouterr().err
+
+
+def _numbered_sequence(n=12, size=(64, 64)):
+    """Frame i is filled with the value 10 * i, so a sample's frames tell which indices it read."""
+    from hybrid.data.sequence import Sequence
+
+    images = np.stack([np.full((*size[::-1], 3), 10 * i, np.uint8) for i in range(n)])
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    return Sequence(images=images, K=K, name="numbered")
+
+
+def _frame_indices(sample):
+    return [round(float(im.mean()) * 255 / 10) for im in sample["images"]]
+
+
+def test_frame_steps_pick_frames_t_minus_k_t_t_plus_k_inside_the_sequence():
+    seq = _numbered_sequence()
+    plain = TripletDataset([seq], 64, 64, num_lookup=2, num_keypoints=0, color_aug=False)
+    wide = TripletDataset([seq], 64, 64, num_lookup=2, num_keypoints=0, color_aug=False, frame_step_max=3)
+    steps = []
+    for i in range(len(wide)):
+        s, t = wide.index[i]
+        a, b = plain[i], wide[i]
+        k = int(b["frame_step"])
+        steps.append(k)
+        assert int(a["frame_step"]) == 1
+        assert _frame_indices(a)[:3] == [t, t - 1, t + 1]
+        assert 1 <= k <= min(3, t, len(seq) - 1 - t)
+        got = _frame_indices(b)
+        assert got[:3] == [t, t - k, t + k]
+        # The second lookup frame t - 2k, or the target itself (marked invalid) before the start.
+        assert got[3] == (t - 2 * k if t - 2 * k >= 0 else t)
+        assert bool(b["lookup_valid"][1]) == (t - 2 * k >= 0)
+        # The step has its own random stream: the other draws equal those of the step-1 dataset.
+        assert bool(a["static"]) == bool(b["static"]) and bool(a["zero_cv"]) == bool(b["zero_cv"])
+    assert set(steps) == {1, 2, 3}
+    with pytest.raises(ValueError, match="frame_step_max"):
+        TripletDataset([seq], 64, 64, num_keypoints=0, frame_step_max=0)

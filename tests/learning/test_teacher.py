@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -9,6 +11,7 @@ import torch.nn.functional as F
 from learning.teacher import (
     AFTeacher,
     FlowNet,
+    TeacherLossWeights,
     appearance_smoothness,
     field_smoothness,
     flow_occlusion_mask,
@@ -162,7 +165,13 @@ def test_stage_losses_finite_and_gradients_reach_only_the_stage(teacher, stage):
     expected = (
         {"registration", "flow_smoothness"}
         if stage == "flow"
-        else {"reprojection", "transform_constraint", "transform_smoothness", "disparity_smoothness"}
+        else {
+            "reprojection",
+            "transform_constraint",
+            "transform_smoothness",
+            "disparity_smoothness",
+            "scale_band",
+        }
     )
     assert set(terms) == expected | {"total"}
     assert terms["total"] == pytest.approx(total.item())
@@ -271,3 +280,24 @@ def test_a_few_steps_lower_both_stages():
             optimiser.step()
             history.append(total.item())
         assert max(history[-3:]) < 0.8 * history[0], (stage, history)
+
+
+def test_scale_band_pulls_a_teacher_at_max_depth_back():
+    """A teacher whose depth sits at max_depth (the collapse seen on a cpu run) gets a gradient back."""
+    torch.manual_seed(0)
+    t = AFTeacher(min_depth=0.5, max_depth=300.0)
+    t.train()
+    B, H, W = 2, 64, 64
+    target, s1 = _shifted_pair(B, H, W, shift=2, seed=1)
+    _, s0 = _shifted_pair(B, H, W, shift=2, seed=2)
+    sources = torch.stack([s0, s1], dim=1)
+    with torch.no_grad():
+        for name, module in t.depth_decoder.convs.items():
+            if name.startswith("dispconv_"):
+                module.conv.bias.fill_(-30.0)  # sigmoid ~ 0: depth = max_depth everywhere
+    _, terms = t.teacher_losses(target, sources, (-1, 1), _intrinsics(B, H, W), "depth")
+    assert terms["scale_band"] == pytest.approx(math.log(300.0 / 80.0) ** 2, rel=1e-3)
+    off = AFTeacher(min_depth=0.5, max_depth=300.0, loss_weights=TeacherLossWeights(scale_band=0.0))
+    _, terms_off = off.teacher_losses(target, sources, (-1, 1), _intrinsics(B, H, W), "depth")
+    assert "scale_band" not in terms_off
+
