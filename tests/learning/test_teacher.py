@@ -300,4 +300,3 @@ def test_scale_band_pulls_a_teacher_at_max_depth_back():
     off = AFTeacher(min_depth=0.5, max_depth=300.0, loss_weights=TeacherLossWeights(scale_band=0.0))
     _, terms_off = off.teacher_losses(target, sources, (-1, 1), _intrinsics(B, H, W), "depth")
     assert "scale_band" not in terms_off
-
