@@ -52,6 +52,10 @@ class ModelConfig:
     correlation_window: int = 9  # self-correlation window of the offset generator
     cost_volume_chunk: int = 0  # depth planes per cost-volume step; 0 = sized automatically to stay in cache
     translation_scale: float = 100.0  # PoseNet: mm per unit of its (0.01-scaled) raw translation output
+    # "random" (or ImageNet via pretrained_path) or "teacher": the student's PoseNet starts from the trained
+    # teacher's (same architecture). From scratch on a CPU budget, the sparse patch loss trains a PoseNet
+    # far more slowly than the teacher's dense reprojection loss does.
+    pose_init: str = "random"
 
 
 @dataclass
@@ -143,7 +147,7 @@ def _cpu() -> TrainConfig:
     cfg = TrainConfig(preset="cpu")
     # Frame steps up to 3: at ~1 mm per frame the far lumen shows < 0.5 px of parallax at 128x96.
     cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6, frame_step_max=3)
-    cfg.model = ModelConfig(num_bins=32, num_keypoints=384)
+    cfg.model = ModelConfig(num_bins=32, num_keypoints=384, pose_init="teacher")
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(flow_max_steps=100, depth_max_steps=300, lr=2e-4, batch_size=4)
     cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 10, 200, 100
@@ -279,6 +283,8 @@ def make_config(
 def _validate(cfg: TrainConfig, source: str) -> None:
     if cfg.model.bin_spacing not in ("linear", "inverse"):
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
+    if cfg.model.pose_init not in ("random", "teacher"):
+        raise ConfigError(f"{source}: model.pose_init must be 'random' or 'teacher'")
     if cfg.ablation.patch not in ("pixel", "fixed", "learnable"):
         raise ConfigError(f"{source}: ablation.patch must be 'pixel', 'fixed' or 'learnable'")
     if not 0 < cfg.model.d_min_init < cfg.model.d_max_init:

@@ -477,6 +477,14 @@ def train_student(
             "cross-teaching needs a teacher: run --stage teacher (or all) first, pass --teacher CKPT, "
             "or switch it off with --set ablation.cross_teaching=false"
         )
+    if cfg.model.pose_init == "teacher":
+        if teacher is None:
+            raise TrainingError(
+                "model.pose_init=teacher needs a teacher: run --stage teacher (or all) first, pass "
+                "--teacher CKPT, or use --set model.pose_init=random"
+            )
+        model.pose_net.load_state_dict(teacher.pose_net.state_dict())
+        logger.info("student PoseNet initialised from the teacher's")
     ckpt = None
     last = loop.ckpt_dir / "last.pt"
     if resume and last.exists():
@@ -587,7 +595,7 @@ def main(argv=None) -> int:
         if args.stage in ("teacher", "all"):
             teacher = train_teacher(loop, cfg, args.resume)
         if args.stage in ("student", "all"):
-            if teacher is None and cfg.ablation.cross_teaching:
+            if teacher is None and (cfg.ablation.cross_teaching or cfg.model.pose_init == "teacher"):
                 path = Path(args.teacher) if args.teacher else run_dir / "checkpoints" / "teacher_last.pt"
                 teacher = load_teacher(path, cfg, device)
             model = train_student(loop, cfg, args.resume, teacher)

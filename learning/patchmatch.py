@@ -19,22 +19,28 @@ in I^{s->t}(Omega) calculates the photometric error with I^t(p_k)". So for keypo
 q_0 = p, q_1..q_8:
 
     x_k = K M D(q_k) K^-1 p        (the centre, back-projected with the k-th support depth)
-    target samples  I^t(p)  (the centre colour, the same for all 9)
-    source samples  I^s<x_k>, k = 0..8
+    e_k = alpha * (1 - SSIM(W^t(p), W^s(x_k))) / 2 + (1 - alpha) * |I^t(p) - I^s<x_k>|
+    error(p) = mean_k e_k
 
-and SSIM + L1 are taken over these 9 pairs. Each support depth is thus pulled toward the depth that makes the
-centre photo-consistent, which is what lets the loss "supervise the depths of non-keypoint pixels". With a
-constant target vector SSIM's contrast-structure factor reduces to ``C2 / (sigma_s^2 + C2)``: it penalises
-the spread of the 9 source samples, i.e. disagreement between the support depths.
+where ``W(x)`` is the 3x3 pixel window around x: each element's "photometric error" is the one of Eq. 3, whose
+SSIM is the usual windowed one. Each support depth is thus pulled toward the depth that makes the centre
+photo-consistent, which is what lets the loss "supervise the depths of non-keypoint pixels".
+
+An earlier reading took one SSIM over the 9 source samples against the constant vector I^t(p). Its
+contrast-structure factor is then ``C2 / (sigma_s^2 + C2)``: it penalises the spread of the 9 projections,
+which is smallest with no translation or flat depth. Measured on synthetic frames with ground-truth depth, that
+loss was lower at zero translation than at the true pose (0.026 vs 0.068 on lumen frames at frame step 3), and
+the students trained with it predicted near-constant depth while their PoseNets drifted away from the
+teacher's; the windowed reading has its minimum at the true pose.
 
 ``projection="support"`` is P2Net's formulation, kept for the fixed-patchmatch ablation (paper Table 5, PM):
 each support pixel q_k is projected with the keypoint's depth, ``x_k = K M D(p) K^-1 q_k``, and compared with
 ``I^t(q_k)`` (P2Net also tilts the patch with a plane normal; here the patch is fronto-parallel).
 
-SSIM over the 9 samples uses per-channel means, population variances and covariance, C1 = 0.01^2 and
-C2 = 0.03^2 (the constants of ``geometry.photometric``), and the error is
-``alpha * clamp((1 - SSIM) / 2, 0, 1) + (1 - alpha) * L1``, both averaged over channels (L1 also over the 9
-samples), alpha = 0.85.
+SSIM (over a 3x3 window for "centre", over the 9 patch samples for "support") uses per-channel means,
+population variances and covariance, C1 = 0.01^2 and C2 = 0.03^2 (the constants of ``geometry.photometric``),
+and the error is ``alpha * clamp((1 - SSIM) / 2, 0, 1) + (1 - alpha) * L1``, both averaged over channels and
+over the 9 elements, alpha = 0.85.
 """
 
 from __future__ import annotations
@@ -65,6 +71,8 @@ UNIT_PATTERN = torch.tensor(
 )
 # The fixed P2Net pattern in pixels (stride 2): 9,2.
 FIXED_PATTERN = 2.0 * UNIT_PATTERN
+# The 3x3 pixel window of a per-element SSIM ("centre" projection).
+_WINDOW = UNIT_PATTERN.clone()
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -261,8 +269,18 @@ def patch_photometric_loss(
 
     # Eq. 8 per keypoint and source.
     target_samples = target_samples.to(dtype).unsqueeze(1)  # B,1,3,N,K
-    dssim = ((1 - _patch_ssim(target_samples, source_samples)) / 2).clamp(0, 1).mean(2)  # B,S,N
     l1 = (target_samples - source_samples).abs().mean((2, 4))  # B,S,N
+    if projection == "centre":
+        # Each element's SSIM over 3x3 pixel windows around p (target) and x_k (source).
+        window = _WINDOW.to(dtype=dtype, device=depth.device)  # 9,2
+        target_win = _sample_points(target.to(dtype), keypoints_xy.unsqueeze(2) + window)  # B,3,N,9
+        source_win = _sample_points(
+            sources.reshape(B * S, 3, H, W).to(dtype), (xy.unsqueeze(3) + window).reshape(B * S, N, 81, 2)
+        ).reshape(B, S, 3, N, 9, 9)
+        ssim = _patch_ssim(target_win.reshape(B, 1, 3, N, 1, 9), source_win)  # B,S,3,N,9
+        dssim = ((1 - ssim) / 2).clamp(0, 1).mean((2, 4))  # B,S,N
+    else:
+        dssim = ((1 - _patch_ssim(target_samples, source_samples)) / 2).clamp(0, 1).mean(2)  # B,S,N
     error = alpha * dssim + (1 - alpha) * l1
 
     # Minimum over the sources that see the whole patch (occlusion handling, Monodepth2).

@@ -53,7 +53,9 @@ def _fixed_batch(cfg):
 def test_smoke_preset_learns(tmp_path):
     out = tmp_path / "run"
     t0 = time.perf_counter()
-    res = _run(["--preset", "smoke", "--data", "synthetic", "--out", str(out)])
+    res = _run(
+        ["--preset", "smoke", "--data", "synthetic", "--out", str(out), "--set", "model.pose_init=teacher"]
+    )
     elapsed = time.perf_counter() - t0
     assert res.returncode == 0, res.stderr[-3000:]
     assert elapsed < 300, f"smoke run took {elapsed:.0f} s"
@@ -81,6 +83,14 @@ def test_smoke_preset_learns(tmp_path):
         )
         after = trained.photometric_term(batch, trained(*_inputs(trained, batch)), _poses(trained, batch))
     assert after < 0.9 * before, (float(before), float(after))
+    # model.pose_init=teacher: the student's PoseNet started from the teacher's and moved little from it.
+    teacher = load_checkpoint(out / "checkpoints" / "teacher_last.pt", kind="teacher")["model"]
+    keys = [k for k in ckpt["model"] if k.startswith("pose_net.") and ckpt["model"][k].is_floating_point()]
+
+    def dist(state):
+        return sum(float((state[k] - teacher[k]).square().sum()) for k in keys) ** 0.5
+
+    assert dist(ckpt["model"]) < 0.5 * dist(untrained.state_dict())
 
 
 def _poses(model, batch):
@@ -161,6 +171,10 @@ def test_bad_inputs_fail_clearly(tmp_path, capsys):
         (["--data", str(tmp_path)], "no images"),
         (["--data", "synthetic", "--set", "loss.nonsense=1"], "no such config key"),
         (["--data", "synthetic", "--set", "data.synth_frames=2"], "at least 3"),
+        (
+            ["--data", "synthetic", "--set", "ablation.cross_teaching=false", "--set", "model.pose_init=teacher"],
+            "teacher_last.pt",
+        ),
     ]
     for extra, message in cases:
         code = main(["--preset", "smoke", "--out", out, "--stage", "student", *extra])

@@ -50,8 +50,22 @@ def _bilinear(img: np.ndarray, x: float, y: float) -> np.ndarray:
     )
 
 
+def _ssim_1d(a: np.ndarray, c: np.ndarray) -> float:
+    """SSIM of two sample vectors (population statistics, C1 = 0.01^2, C2 = 0.03^2)."""
+    mu_a, mu_c = a.mean(), c.mean()
+    var_a, var_c = ((a - mu_a) ** 2).mean(), ((c - mu_c) ** 2).mean()
+    cov = ((a - mu_a) * (c - mu_c)).mean()
+    c1, c2 = 0.01**2, 0.03**2
+    return (2 * mu_a * mu_c + c1) * (2 * cov + c2) / ((mu_a**2 + mu_c**2 + c1) * (var_a + var_c + c2))
+
+
 def _hand_patch_loss(target, sources, depth, poses, K, keypoints, valid, stride=2, projection="centre"):
-    """Loop-based reference of the patch loss with the fixed pattern (numpy float64)."""
+    """Loop-based reference of the patch loss with the fixed pattern (numpy float64).
+
+    "centre": element k projects the keypoint with the k-th support depth; its error is SSIM over the 3x3
+    pixel windows around the keypoint (target) and the projection (source), and L1 between the centres.
+    "support": P2Net, every support pixel projected with the keypoint's depth, one SSIM over the 9 samples.
+    """
     target, sources, depth = target.numpy(), sources.numpy(), depth.numpy()
     poses, K, keypoints, valid = poses.numpy(), K.numpy(), keypoints.numpy(), valid.numpy()
     B, S, _, H, W = sources.shape
@@ -70,7 +84,7 @@ def _hand_patch_loss(target, sources, depth, poses, K, keypoints, valid, stride=
             best = math.inf
             for s in range(S):
                 R, t = poses[b, s, :3, :3], poses[b, s, :3, 3]
-                tgt_vals, src_vals, inside = [], [], True
+                tgt_vals, projections, inside = [], [], True
                 for k in range(9):
                     if projection == "centre":
                         pix, d = (px, py), depths[k]
@@ -82,25 +96,21 @@ def _hand_patch_loss(target, sources, depth, poses, K, keypoints, valid, stride=
                     u = K[b] @ (R @ X + t)
                     x, y = u[0] / u[2], u[1] / u[2]
                     inside &= u[2] > 0 and 0 <= x <= W - 1 and 0 <= y <= H - 1
-                    src_vals.append(_bilinear(sources[b, s], x, y))
+                    projections.append((x, y))
                 if not inside:
                     continue
                 a = np.stack(tgt_vals, 1)  # 3,9
-                c = np.stack(src_vals, 1)
-                dssim, l1 = 0.0, 0.0
-                for ch in range(3):
-                    mu_a, mu_c = a[ch].mean(), c[ch].mean()
-                    var_a = ((a[ch] - mu_a) ** 2).mean()
-                    var_c = ((c[ch] - mu_c) ** 2).mean()
-                    cov = ((a[ch] - mu_a) * (c[ch] - mu_c)).mean()
-                    c1, c2 = 0.01**2, 0.03**2
-                    ssim = (
-                        (2 * mu_a * mu_c + c1)
-                        * (2 * cov + c2)
-                        / ((mu_a**2 + mu_c**2 + c1) * (var_a + var_c + c2))
-                    )
-                    dssim += min(max((1 - ssim) / 2, 0.0), 1.0) / 3
-                    l1 += np.abs(a[ch] - c[ch]).mean() / 3
+                c = np.stack([_bilinear(sources[b, s], x, y) for x, y in projections], 1)
+                l1 = np.abs(a - c).mean()
+                if projection == "centre":
+                    tw = np.stack([_bilinear(target[b], px + gx, py + gy) for gx, gy in grid], 1)  # 3,9
+                    dssim = 0.0
+                    for x, y in projections:
+                        sw = np.stack([_bilinear(sources[b, s], x + gx, y + gy) for gx, gy in grid], 1)
+                        for ch in range(3):
+                            dssim += min(max((1 - _ssim_1d(tw[ch], sw[ch])) / 2, 0.0), 1.0) / 27
+                else:
+                    dssim = sum(min(max((1 - _ssim_1d(a[ch], c[ch])) / 2, 0.0), 1.0) for ch in range(3)) / 3
                 best = min(best, 0.85 * dssim + 0.15 * l1)
             if best < math.inf:
                 per_kp[b, n] = best
@@ -335,7 +345,8 @@ def test_loss_vanishes_for_exact_warp_and_grows_with_wrong_depth(projection):
     support = support_pixels(kp, None)
     args = (source.unsqueeze(1), depth, pose.unsqueeze(1), K, kp, valid, support)
     loss_true, per_kp = patch_photometric_loss(target, *args, projection=projection)
-    assert per_kp.shape == (1, 4) and loss_true < 1e-9
+    # "centre" takes SSIM over unwarped 3x3 pixel windows: an exact warp leaves ~1e-4, not 0.
+    assert per_kp.shape == (1, 4) and loss_true < (3e-4 if projection == "centre" else 1e-9)
     for factor in (0.8, 1.3):
         wrong = (source.unsqueeze(1), depth * factor, *args[2:])
         loss_wrong, _ = patch_photometric_loss(target, *wrong, projection=projection)
@@ -352,7 +363,9 @@ def test_centre_reading_supervises_support_depths():
     args = (source.unsqueeze(1), bad, pose.unsqueeze(1), K, kp, valid, support)
     _, centre = patch_photometric_loss(target, *args, projection="centre")
     _, p2net = patch_photometric_loss(target, *args, projection="support")
-    assert centre[0, 0] > 1e-3 and centre[0, 1:].max() < 1e-9
+    _, clean = patch_photometric_loss(target, source.unsqueeze(1), depth, *args[2:], projection="centre")
+    assert centre[0, 0] > clean[0, 0] + 1e-3
+    torch.testing.assert_close(centre[0, 1:], clean[0, 1:])
     assert p2net.max() < 1e-9
 
 
@@ -362,7 +375,7 @@ def test_minimum_over_sources_per_keypoint():
     # Occlude keypoint 0's footprint in source A and keypoint 1's in source B (same camera, both t-1/t+1).
     occluded_a, occluded_b = source.clone(), source.clone()
     occluded_a[..., 10:28, 14:30] = 0.1
-    occluded_b[..., 18:36, 26:44] = 0.9
+    occluded_b[..., 18:36, 29:44] = 0.9
 
     def run(srcs):
         S = srcs.shape[1]
@@ -377,7 +390,9 @@ def test_minimum_over_sources_per_keypoint():
     assert per_a[0, 0] > 0.05 and per_b[0, 1] > 0.05
     torch.testing.assert_close(per_ab, torch.minimum(per_a, per_b))
     torch.testing.assert_close(per_ab, per_ba)
-    assert loss_ab < 1e-9 < min(loss_a, loss_b)
+    # Each keypoint is clear in one source; the windowed SSIM of an exact warp is ~1e-4, not 0 (the 3x3
+    # windows are not warped).
+    assert loss_ab < 3e-4 < 0.05 < min(loss_a, loss_b)
 
 
 def test_out_of_view_source_is_ignored_and_unseen_keypoint_dropped(tiny_scene):
@@ -479,4 +494,42 @@ def test_pose_direction_matters():
     )
     swapped = tgt_from_src.unsqueeze(1)
     wrong, _ = patch_photometric_loss(target, source.unsqueeze(1), depth, swapped, K, kp, valid, support)
-    assert right < 1e-9 < 1e-2 < wrong
+    assert right < 3e-4 < 1e-2 < wrong
+
+
+@pytest.mark.parametrize("scene", ["lumen", "surface"])
+def test_centre_reading_has_its_minimum_at_the_true_pose_on_rendered_frames(scene):
+    """With ground-truth depth, the true pose must beat no motion. A single SSIM over the 9 projections
+    against the constant centre colour (an earlier reading) failed this: it rewards projections that
+    coincide, i.e. zero translation or flat depth, and trained students to predict flat depth."""
+    from geometry.keypoints import select_keypoints
+    from hybrid.synth import render_sequence
+
+    seq = render_sequence(scene=scene, frames=12, size=(128, 96), seed=1000)
+    images = torch.from_numpy(seq.images).permute(0, 3, 1, 2).double() / 255
+    depths = torch.from_numpy(seq.depths)[:, None].double().clamp(min=1.0)
+    world_from_cam = torch.from_numpy(seq.world_from_camera)
+    K = torch.from_numpy(seq.K)[None]
+    moved = 0
+    for t in range(3, 9):
+        poses = torch.stack([inverse_se3(world_from_cam[j]) @ world_from_cam[t] for j in (t - 3, t + 3)])[
+            None
+        ]
+        if poses[0, :, :3, 3].norm(dim=-1).min() < 1.0:
+            continue  # a pause: no parallax to judge
+        moved += 1
+        kp, valid = select_keypoints(images[t : t + 1].float(), 256, seed=0)
+        kp = kp.double()
+        support = support_pixels(kp, None)
+        sources = images[[t - 3, t + 3]][None]
+
+        args = (images[t : t + 1], sources, depths[t : t + 1])
+        rest = (K, kp, valid, support)
+
+        no_translation = poses.clone()
+        no_translation[..., :3, 3] = 0
+        true = patch_photometric_loss(*args, poses, *rest)[0]
+        still = patch_photometric_loss(*args, no_translation, *rest)[0]
+        identity = patch_photometric_loss(*args, torch.eye(4, dtype=poses.dtype).expand_as(poses), *rest)[0]
+        assert true < 0.5 * still and true < 0.5 * identity, (float(true), float(still), float(identity))
+    assert moved >= 2

@@ -1,0 +1,106 @@
+"""How clearly the photometric losses, given ground-truth poses, prefer ground-truth depth over wrong depth.
+
+For synthetic sequences (seeds 1000+, both families) and each frame step k, every target t is compared with
+its sources t-k and t+k under ground-truth poses, and the loss of GT depth is set against: constant depth
+(the frame's median), a blurred GT (15x15 box), half and one-and-a-half contrast (median * (gt/median)^0.5 and
+^1.5) and a wrong scale (x0.7, x1.4). Losses: the patch loss of the training (fixed 3x3 stride-2 pattern,
+DSO keypoints, min over sources) and the per-pixel SSIM+L1 loss with Monodepth2's auto-mask. The margin
+``loss(variant) - loss(gt)`` is the depth signal a network can learn from; this is the measurement behind
+the cpu preset's ``data.frame_step_max``.
+
+    python benchmarks/loss_landscape.py [--steps 1 3] [--size 128 96] [--frames 20]
+        [--out benchmarks/results/loss_landscape.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from geometry.keypoints import select_keypoints
+from geometry.warp import warp_image
+from hybrid.synth import render_sequence
+from learning.losses import min_reprojection_loss
+from learning.patchmatch import patch_photometric_loss, support_pixels
+
+SEQUENCES = (("lumen", 1000), ("surface", 1001), ("lumen", 1002), ("surface", 1003))
+
+
+def variants(gt: torch.Tensor) -> dict[str, torch.Tensor]:
+    med = gt.median()
+    return {
+        "gt": gt,
+        "constant": torch.full_like(gt, float(med)),
+        "blur15": F.avg_pool2d(F.pad(gt, (7, 7, 7, 7), mode="replicate"), 15, 1),
+        "contrast0.5": med * (gt / med) ** 0.5,
+        "contrast1.5": med * (gt / med) ** 1.5,
+        "scale0.7": gt * 0.7,
+        "scale1.4": gt * 1.4,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, nargs="+", default=[1, 3])
+    p.add_argument("--size", type=int, nargs=2, default=[128, 96], metavar=("W", "H"))
+    p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--keypoints", type=int, default=384)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "loss_landscape.json"))
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    acc: dict = {}
+    for scene, seed in tqdm(SEQUENCES, desc="sequences"):
+        seq = render_sequence(scene=scene, frames=args.frames, size=tuple(args.size), seed=seed)
+        images = torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255
+        depths = torch.from_numpy(seq.depths)[:, None].float().clamp(min=1.0)
+        world_from_cam = torch.from_numpy(seq.world_from_camera).double()
+        K = torch.from_numpy(seq.K).float()[None]
+        k_max = max(args.steps)
+        for t in range(k_max, len(images) - k_max):  # the same targets for every step
+            target = images[t : t + 1]
+            kp, kv = select_keypoints(target, args.keypoints, seed=0)
+            support = support_pixels(kp, None, 2)
+            for k in args.steps:
+                idx = (t - k, t + k)
+                sources = images[list(idx)][None]
+                src_from_tgt = torch.stack(
+                    [(torch.linalg.inv(world_from_cam[j]) @ world_from_cam[t]).float() for j in idx]
+                )[None]
+                for name, depth in variants(depths[t : t + 1]).items():
+                    warped, valid = zip(
+                        *(warp_image(sources[:, j], depth, src_from_tgt[:, j], K) for j in range(2))
+                    )
+                    pixel = min_reprojection_loss(
+                        target, torch.stack(warped, 1), torch.stack(valid, 1), identity=sources
+                    )
+                    patch, _ = patch_photometric_loss(
+                        target, sources, depth, src_from_tgt, K, kp, kv, support, projection="support"
+                    )
+                    for loss_name, value in (("patch", patch), ("pixel_automask", pixel)):
+                        acc.setdefault((scene, k, loss_name, name), []).append(float(value))
+    results: dict = {}
+    for (scene, k, loss_name, name), values in acc.items():
+        results.setdefault(scene, {}).setdefault(f"step{k}", {}).setdefault(loss_name, {})[name] = float(
+            np.mean(values)
+        )
+    for scene, by_step in results.items():
+        for step, by_loss in by_step.items():
+            for loss_name, by_variant in by_loss.items():
+                gt = by_variant["gt"]
+                margins = "  ".join(f"{n} {v - gt:+.5f}" for n, v in by_variant.items() if n != "gt")
+                print(f"{scene:8s} {step:6s} {loss_name:15s} gt {gt:.5f}  margins: {margins}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"size": args.size, "frames": args.frames, "results": results}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
