@@ -172,7 +172,14 @@ def test_bad_inputs_fail_clearly(tmp_path, capsys):
         (["--data", "synthetic", "--set", "loss.nonsense=1"], "no such config key"),
         (["--data", "synthetic", "--set", "data.synth_frames=2"], "at least 3"),
         (
-            ["--data", "synthetic", "--set", "ablation.cross_teaching=false", "--set", "model.pose_init=teacher"],
+            [
+                "--data",
+                "synthetic",
+                "--set",
+                "ablation.cross_teaching=false",
+                "--set",
+                "model.pose_init=teacher",
+            ],
             "teacher_last.pt",
         ),
     ]
