@@ -3,8 +3,10 @@
 For synthetic sequences (seeds 1000+, both families) and each frame step k, every target t is compared with
 its sources t-k and t+k under ground-truth poses, and the loss of GT depth is set against: constant depth
 (the frame's median), a blurred GT (15x15 box), half and one-and-a-half contrast (median * (gt/median)^0.5 and
-^1.5) and a wrong scale (x0.7, x1.4). Losses: the patch loss of the training (fixed 3x3 stride-2 pattern,
-DSO keypoints, min over sources) and the per-pixel SSIM+L1 loss with Monodepth2's auto-mask. The margin
+^1.5) and a wrong scale (x0.7, x1.4); and, with GT depth, wrong poses: no translation, identity, half and
+double translation. Losses: the patch loss with the fixed 3x3 stride-2 pattern on DSO keypoints,
+min over sources, in both readings ("centre": the paper's, as trained; "support": P2Net's), and the per-pixel
+SSIM+L1 loss with Monodepth2's auto-mask. The margin
 ``loss(variant) - loss(gt)`` is the depth signal a network can learn from; this is the measurement behind
 the cpu preset's ``data.frame_step_max``.
 
@@ -73,17 +75,29 @@ def main() -> None:
                 src_from_tgt = torch.stack(
                     [(torch.linalg.inv(world_from_cam[j]) @ world_from_cam[t]).float() for j in idx]
                 )[None]
-                for name, depth in variants(depths[t : t + 1]).items():
-                    warped, valid = zip(
-                        *(warp_image(sources[:, j], depth, src_from_tgt[:, j], K) for j in range(2))
-                    )
+                gt_depth = depths[t : t + 1]
+                cases = [(name, d, src_from_tgt) for name, d in variants(gt_depth).items()]
+                for name, scale in (("pose:no_translation", 0.0), ("pose:t_x0.5", 0.5), ("pose:t_x2", 2.0)):
+                    pose = src_from_tgt.clone()
+                    pose[..., :3, 3] *= scale
+                    cases.append((name, gt_depth, pose))
+                cases.append(("pose:identity", gt_depth, torch.eye(4).expand_as(src_from_tgt)))
+                for name, depth, pose in cases:
+                    warped, valid = zip(*(warp_image(sources[:, j], depth, pose[:, j], K) for j in range(2)))
                     pixel = min_reprojection_loss(
                         target, torch.stack(warped, 1), torch.stack(valid, 1), identity=sources
                     )
-                    patch, _ = patch_photometric_loss(
-                        target, sources, depth, src_from_tgt, K, kp, kv, support, projection="support"
+                    patch_support, _ = patch_photometric_loss(
+                        target, sources, depth, pose, K, kp, kv, support, projection="support"
                     )
-                    for loss_name, value in (("patch", patch), ("pixel_automask", pixel)):
+                    patch_centre, _ = patch_photometric_loss(
+                        target, sources, depth, pose, K, kp, kv, support, projection="centre"
+                    )
+                    for loss_name, value in (
+                        ("patch_support", patch_support),
+                        ("patch_centre", patch_centre),
+                        ("pixel_automask", pixel),
+                    ):
                         acc.setdefault((scene, k, loss_name, name), []).append(float(value))
     results: dict = {}
     for (scene, k, loss_name, name), values in acc.items():

@@ -134,6 +134,7 @@ def ablation_of(cfg: TrainConfig) -> Ablation:
         cross_teaching=a.cross_teaching,
         self_teaching=a.self_teaching,
         scale_band=cfg.loss.scale_band > 0,
+        pose_prior=cfg.loss.pose_prior > 0,
     )
 
 
@@ -440,6 +441,7 @@ def train_teacher(loop: Loop, cfg: TrainConfig, resume: bool) -> AFTeacher:
         load_state_strict(teacher, ckpt["model"], last)
     step_module = _TeacherStep(teacher)
     loop.dataset.frame_step_max = tc.frame_step_max
+    loop.dataset.pose_prior = False  # the teacher does not use it
     for stage, first, stop in (("flow", 0, flow_steps), ("depth", flow_steps, total)):
         if ckpt is not None and int(ckpt["step"]) >= stop:
             continue
@@ -497,9 +499,11 @@ def train_student(
         self_teaching=lw.self_teaching,
         smoothness=lw.smoothness,
         scale_band=lw.scale_band,
+        pose_prior=lw.pose_prior,
     )
     step_module = _StudentStep(model, teacher if cfg.ablation.cross_teaching else None, weights)
     loop.dataset.frame_step_max = cfg.data.frame_step_max
+    loop.dataset.pose_prior = cfg.loss.pose_prior > 0
     spe = loop.steps_per_epoch(cfg.optim.batch_size)
     total = _total_steps(cfg.optim.epochs, cfg.optim.max_steps, spe)
 
@@ -579,6 +583,7 @@ def main(argv=None) -> int:
             num_keypoints=cfg.model.num_keypoints if cfg.ablation.patch != "pixel" else 0,
             seed=cfg.seed,
             frame_step_max=cfg.data.frame_step_max,
+            pose_prior=cfg.loss.pose_prior > 0,
         )
         if d.main:
             run_dir.mkdir(parents=True, exist_ok=True)

@@ -28,6 +28,7 @@ __all__ = [
     "self_teaching_loss",
     "smoothness_loss",
     "scale_band_loss",
+    "pose_prior_loss",
     "min_reprojection_loss",
     "total_loss",
 ]
@@ -36,7 +37,7 @@ logger = logging.getLogger(__name__)
 
 _EPS = 1e-7
 
-TERM_NAMES = ("patch", "cross_teaching", "self_teaching", "smoothness", "scale_band")
+TERM_NAMES = ("patch", "cross_teaching", "self_teaching", "smoothness", "scale_band", "pose_prior")
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,7 @@ class LossWeights:
     self_teaching: float = 0.002
     smoothness: float = 1e-4
     scale_band: float = 0.1  # not in the paper: keeps the depth scale (a free gauge) off the sigmoid's ends
+    pose_prior: float = 0.0  # not in the paper: pull of the PoseNet toward classical two-view poses
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,7 @@ class Ablation:
     - with both off, the photometric term is the per-pixel :func:`min_reprojection_loss`.
     - ``cross_teaching`` / ``self_teaching`` / ``smoothness``: whether those terms enter the total.
     - ``scale_band``: the gauge term :func:`scale_band_loss` (not one of the paper's components).
+    - ``pose_prior``: :func:`pose_prior_loss` against classical two-view poses (not the paper's; off by default).
     """
 
     cost_volume: bool = True
@@ -69,6 +72,7 @@ class Ablation:
     fixed_patchmatch: bool = False
     smoothness: bool = True
     scale_band: bool = True
+    pose_prior: bool = False
 
     def __post_init__(self) -> None:
         if self.learnable_patchmatch and self.fixed_patchmatch:
@@ -91,6 +95,7 @@ class Ablation:
             "self_teaching": self.self_teaching,
             "smoothness": self.smoothness,
             "scale_band": self.scale_band,
+            "pose_prior": self.pose_prior,
         }
         return tuple(name for name in TERM_NAMES if on[name])
 
@@ -237,6 +242,35 @@ def scale_band_loss(
     log_lo, log_hi = float(torch.tensor(lo).log()), float(torch.tensor(hi).log())
     outside = torch.relu(log_lo - typical) + torch.relu(typical - log_hi)
     return outside.square()
+
+
+def pose_prior_loss(
+    src_from_tgt: torch.Tensor, prior: torch.Tensor, valid: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Distance of predicted poses from classical two-view ones (:mod:`geometry.two_view`), up to scale.
+
+    Per pose: the chordal rotation distance ``||R - R_prior||_F / (2 sqrt 2)`` (``sin(theta / 2)``, about half
+    the angle in radians) plus the chord between the unit translation directions (``2 sin(phi / 2)``, about
+    the angle); both grow linearly, so a few bad priors pull no harder than a few good ones. The prior's
+    translation length is ignored (one view pair has no scale).
+    Args: src_from_tgt ``B,S,4,4`` (predicted, with graph); prior ``B,S,4,4``; valid ``B,S`` bool or None.
+    Returns the mean over the valid poses (0 with a graph when none is valid).
+    """
+    if src_from_tgt.ndim != 4 or src_from_tgt.shape[-2:] != (4, 4):
+        raise ValueError(f"src_from_tgt must be B,S,4,4, got {tuple(src_from_tgt.shape)}")
+    if prior.shape != src_from_tgt.shape:
+        raise ValueError(f"prior must be {tuple(src_from_tgt.shape)}, got {tuple(prior.shape)}")
+    prior = prior.to(src_from_tgt.dtype).detach()
+    rot = ((src_from_tgt[..., :3, :3] - prior[..., :3, :3]).square().sum((-2, -1)) + _EPS).sqrt() / (
+        2 * 2**0.5
+    )
+    t = src_from_tgt[..., :3, 3]
+    t = t / (t.norm(dim=-1, keepdim=True) + _EPS)
+    t_prior = prior[..., :3, 3] / (prior[..., :3, 3].norm(dim=-1, keepdim=True) + _EPS)
+    direction = ((t - t_prior).square().sum(-1) + _EPS).sqrt()
+    per_pose = rot + direction
+    mask = torch.ones_like(per_pose) if valid is None else valid.to(per_pose.dtype)
+    return (per_pose * mask).sum() / mask.sum().clamp(min=1.0)
 
 
 def min_reprojection_loss(

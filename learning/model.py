@@ -26,6 +26,7 @@ from learning.losses import (
     LossWeights,
     cross_teaching_loss,
     min_reprojection_loss,
+    pose_prior_loss,
     scale_band_loss,
     self_teaching_loss,
     smoothness_loss,
@@ -220,6 +221,14 @@ class MultiFrameDepthModel(nn.Module):
             )
         if ablation.scale_band:
             terms["scale_band"] = scale_band_loss(outputs["depth"], self.settings.scale_band, mask)
+        if ablation.pose_prior:
+            if "pose_prior" not in batch:
+                raise ValueError(
+                    "the pose prior is on but the batch has no 'pose_prior' (TripletDataset pose_prior)"
+                )
+            offsets = batch["offsets"][0]
+            predicted = torch.stack([poses[int(offsets[i])] for i in batch["loss_sources"][0]], 1)
+            terms["pose_prior"] = pose_prior_loss(predicted, batch["pose_prior"], batch["pose_prior_valid"])
         if ablation.cross_teaching:
             if teacher is None:
                 raise ValueError(

@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import Dataset
 
 from geometry.keypoints import select_keypoints
+from geometry.two_view import relative_pose
 from hybrid.data.sequence import Sequence, SequenceError
 
 __all__ = ["TripletDataset", "color_jitter"]
@@ -58,6 +59,8 @@ class TripletDataset(Dataset):
             from 1..frame_step_max, shrunk where the sequence ends. Forward motion in a lumen gives little
             parallax per frame near the far centre; wider steps multiply the depth signal there (the model
             only sees the offsets' signs, so the step needs no other change).
+        pose_prior: add ``pose_prior`` ``S,4,4`` (classical two-view ``src_from_tgt`` of the loss sources, unit
+            translation; :func:`geometry.two_view.relative_pose`) and ``pose_prior_valid`` ``S``. Cached.
     """
 
     def __init__(
@@ -73,6 +76,7 @@ class TripletDataset(Dataset):
         seed: int = 0,
         cache: bool = True,
         frame_step_max: int = 1,
+        pose_prior: bool = False,
     ):
         if frame_step_max < 1:
             raise ValueError(f"frame_step_max must be >= 1, got {frame_step_max}")
@@ -93,6 +97,8 @@ class TripletDataset(Dataset):
         self.num_keypoints = num_keypoints
         self.seed = seed
         self.frame_step_max = frame_step_max
+        self.pose_prior = pose_prior
+        self._prior_cache: dict = {}
         self.epoch = 0
         self.index = [(s, t) for s, seq in enumerate(self.sequences) for t in range(1, len(seq) - 1)]
         self.offsets = [0, -1, 1] + [-k for k in range(2, num_lookup + 1)]
@@ -112,6 +118,18 @@ class TripletDataset(Dataset):
         if self._cache is not None:
             self._cache[key] = im
         return im
+
+    def _prior(self, s: int, t: int, j: int, target, source, sample) -> tuple[torch.Tensor, bool]:
+        key = (s, t, j)
+        if key not in self._prior_cache:
+            est = relative_pose(
+                target.permute(1, 2, 0).numpy(),
+                source.permute(1, 2, 0).numpy(),
+                sample["K"].numpy(),
+                mask=sample["mask"][0].numpy() > 0.5,
+            )
+            self._prior_cache[key] = (torch.from_numpy(est.b_from_a).float(), bool(est.ok and j != t))
+        return self._prior_cache[key]
 
     def frame_step(self, i: int, t: int, length: int) -> int:
         """The frame step of sample ``i`` (target ``t`` of a ``length``-frame sequence) this epoch."""
@@ -154,6 +172,12 @@ class TripletDataset(Dataset):
         # ManyDepth draws the zero-cost-volume augmentation only for non-static samples.
         if not sample["static"]:
             sample["zero_cv"] = torch.tensor(bool(rng.random() < self.zero_cv_prob))
+        if self.pose_prior:
+            priors = [
+                self._prior(s, t, t + self.offsets[f] * step, images[0], images[f], sample) for f in (1, 2)
+            ]
+            sample["pose_prior"] = torch.stack([p for p, _ in priors])
+            sample["pose_prior_valid"] = torch.tensor([ok for _, ok in priors])
         if seq.has_depth:
             sample["depth_gt"] = torch.from_numpy(np.nan_to_num(seq.depth(t)).astype(np.float32))[None]
         if self.num_keypoints:

@@ -271,3 +271,26 @@ def test_frame_steps_pick_frames_t_minus_k_t_t_plus_k_inside_the_sequence():
     assert set(steps) == {1, 2, 3}
     with pytest.raises(ValueError, match="frame_step_max"):
         TripletDataset([seq], 64, 64, num_keypoints=0, frame_step_max=0)
+
+
+def test_dataset_pose_prior_is_the_two_view_pose_of_each_loss_source():
+    from geometry.two_view import relative_pose
+
+    cfg = make_config("smoke")
+    cfg.data.synth_frames = 8
+    seq = load_sequences(["synthetic:lumen"], cfg)
+    ds = TripletDataset(seq, 64, 64, num_keypoints=0, color_aug=False, frame_step_max=2, pose_prior=True)
+    sample = ds[3]
+    assert sample["pose_prior"].shape == (2, 4, 4) and sample["pose_prior_valid"].dtype == torch.bool
+    s, t = ds.index[3]
+    k = int(sample["frame_step"])
+    for f, j in ((1, t - k), (2, t + k)):
+        est = relative_pose(
+            sample["images"][0].permute(1, 2, 0).numpy(),
+            sample["images"][f].permute(1, 2, 0).numpy(),
+            sample["K"].numpy(),
+        )
+        np.testing.assert_allclose(sample["pose_prior"][f - 1].numpy(), est.b_from_a, atol=1e-6)
+        assert bool(sample["pose_prior_valid"][f - 1]) == est.ok
+        assert (s, t, j) in ds._prior_cache
+    assert "pose_prior" not in TripletDataset(seq, 64, 64, num_keypoints=0)[3]

@@ -11,6 +11,7 @@ from learning.losses import (
     cross_teaching_loss,
     median_align,
     min_reprojection_loss,
+    pose_prior_loss,
     scale_band_loss,
     self_teaching_loss,
     smoothness_loss,
@@ -172,13 +173,14 @@ def _terms():
         "self_teaching": torch.tensor(0.2, requires_grad=True),
         "smoothness": torch.tensor(1.5, requires_grad=True),
         "scale_band": torch.tensor(0.5, requires_grad=True),
+        "pose_prior": torch.tensor(0.25, requires_grad=True),
     }
 
 
 def test_total_matches_hand_sum_with_paper_weights():
     terms = _terms()
     total, log = total_loss(terms, LossWeights(), Ablation())
-    expected = 1.0 * 0.7 + 0.02 * 0.3 + 0.002 * 0.2 + 1e-4 * 1.5 + 0.1 * 0.5
+    expected = 1.0 * 0.7 + 0.02 * 0.3 + 0.002 * 0.2 + 1e-4 * 1.5 + 0.1 * 0.5  # pose prior off by default
     assert total.item() == pytest.approx(expected, rel=1e-6)
     assert log["total"] == pytest.approx(expected, rel=1e-6)
     assert log["cross_teaching"] == pytest.approx(0.3)
@@ -226,7 +228,8 @@ def test_ablation_rows_and_photometric_modes():
     assert Ablation.table3(3).photometric_mode == "learnable"
     assert Ablation.table3(4).enabled_terms() == ("patch", "cross_teaching", "smoothness", "scale_band")
     assert Ablation(learnable_patchmatch=False, fixed_patchmatch=True).photometric_mode == "fixed"
-    assert Ablation().enabled_terms() == TERM_NAMES
+    assert Ablation(pose_prior=True).enabled_terms() == TERM_NAMES
+    assert "pose_prior" not in Ablation().enabled_terms()  # off unless asked for
     with pytest.raises(ValueError):
         Ablation(fixed_patchmatch=True)
     with pytest.raises(ValueError):
@@ -255,6 +258,37 @@ def test_scale_band_is_zero_inside_and_squared_log_distance_outside():
     assert scale_band_loss(masked, (20.0, 80.0)).item() > 0.0
     with pytest.raises(ValueError, match="band"):
         scale_band_loss(depth, (80.0, 20.0))
+
+
+def _rt(axis_angle, t):
+    from geometry.camera import pose_from_axis_angle
+
+    return pose_from_axis_angle(torch.tensor([axis_angle]), torch.tensor([t]))[0]
+
+
+def test_pose_prior_ignores_scale_and_measures_angles():
+    prior = torch.stack([_rt((0.0, 0.02, 0.0), (0.0, 0.0, 1.0)), _rt((0.01, 0.0, 0.0), (1.0, 0.0, 0.0))])[
+        None
+    ]
+    same_up_to_scale = prior.clone()
+    same_up_to_scale[..., :3, 3] *= 3.7
+    assert pose_prior_loss(same_up_to_scale, prior).item() < 1e-3
+    # 10 degrees off in translation direction only: chord 2 sin(5 deg); rotation chord sin(theta/2).
+    turned = prior.clone()
+    a = math.radians(10)
+    turned[0, 0, :3, 3] = torch.tensor([math.sin(a), 0.0, math.cos(a)])
+    expected = 2 * math.sin(a / 2) / 2  # one of the two poses is off
+    assert pose_prior_loss(turned, prior).item() == pytest.approx(expected, abs=2e-3)
+    rotated = prior.clone()
+    rotated[0, 1] = _rt((0.01 + 0.1, 0.0, 0.0), (1.0, 0.0, 0.0))
+    assert pose_prior_loss(rotated, prior).item() == pytest.approx(math.sin(0.05) / 2, abs=2e-3)
+    # Invalid priors do not count; gradients reach the prediction.
+    pred = turned.clone().requires_grad_(True)
+    assert pose_prior_loss(pred, prior, torch.tensor([[False, True]])).item() < 1e-3
+    pose_prior_loss(pred, prior).backward()
+    assert pred.grad[0, 0].abs().sum() > 0
+    with pytest.raises(ValueError, match="prior"):
+        pose_prior_loss(prior, prior[:, :1])
 
 
 def test_min_reprojection_auto_mask_drops_pixels_the_unwarped_source_explains():

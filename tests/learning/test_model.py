@@ -55,6 +55,28 @@ def test_training_step_reaches_every_parameter(ablation):
     assert all(n.startswith("patchmatch.offset_generator.conv1") for n in missing), missing
 
 
+def test_pose_prior_term_pulls_only_the_pose_net():
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8, ablation=Ablation(pose_prior=True))).train()
+    batch = _batch()
+    with pytest.raises(ValueError, match="pose_prior"):
+        model.training_losses(batch, teacher=_Teacher())
+    prior = torch.eye(4).expand(2, 2, 4, 4).clone()
+    prior[:, 0, 2, 3], prior[:, 1, 2, 3] = 1.0, -1.0  # t-1 ahead of the target, t+1 behind
+    batch.update(pose_prior=prior, pose_prior_valid=torch.ones(2, 2, dtype=torch.bool))
+    _, log, _ = model.training_losses(batch, teacher=_Teacher())
+    assert log["pose_prior"] > 0
+    model.zero_grad()
+    from learning.losses import pose_prior_loss
+
+    offsets = batch["offsets"][0]
+    poses = model.predict_poses(batch["images_aug"], batch["offsets"])
+    pose_prior_loss(torch.stack([poses[int(offsets[i])] for i in (1, 2)], 1), prior).backward()
+    grads = {
+        n.split(".")[0] for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0
+    }
+    assert grads == {"pose_net"}
+
+
 def test_training_step_updates_learned_range_only_in_train_mode():
     model = MultiFrameDepthModel(ModelSettings(num_bins=8))
     r = model.depth_net.cost_volume.depth_range

@@ -1,0 +1,104 @@
+"""Relative-pose accuracy on held-out synthetic sequences: classical two-view (DIS flow + essential matrix)
+and, optionally, a trained checkpoint's PoseNet.
+
+For frame pairs (a, a+k) of seeds 1000-1003 (both scene families) with at least 0.5 mm of motion, prints the
+mean rotation error (degrees), the median angle between the estimated and true translation directions, and
+for the PoseNet the correlation of its translation length with the true one (per-frame scale is free, so
+this only shows whether it tracks speed at all).
+
+    python benchmarks/two_view_pose.py [--steps 1 3] [--checkpoint CKPT] [--out ...json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geometry.two_view import relative_pose
+from hybrid.synth import render_sequence
+
+SEQUENCES = (("lumen", 1000), ("surface", 1001), ("lumen", 1002), ("surface", 1003))
+
+
+def errors(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:
+    dR = true[:3, :3].T @ est[:3, :3]
+    rot = math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    a, b = true[:3, 3], est[:3, 3]
+    cos = a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-12)
+    return rot, math.degrees(math.acos(np.clip(cos, -1, 1)))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, nargs="+", default=[1, 3])
+    p.add_argument("--size", type=int, nargs=2, default=[128, 96], metavar=("W", "H"))
+    p.add_argument("--frames", type=int, default=24)
+    p.add_argument("--checkpoint", help="also score this checkpoint's PoseNet (student or teacher)")
+    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "two_view_pose.json"))
+    args = p.parse_args()
+    torch.set_num_threads(2)
+    pose_net = None
+    if args.checkpoint:
+        from hybrid.checkpoint import load_checkpoint, load_state_strict
+        from hybrid.config import config_from_dict
+        from hybrid.train import build_student, build_teacher
+
+        ckpt = load_checkpoint(args.checkpoint)
+        cfg = config_from_dict(ckpt["config"], args.checkpoint)
+        net = build_teacher(cfg) if ckpt.get("kind") == "teacher" else build_student(cfg)
+        load_state_strict(net, ckpt["model"], args.checkpoint)
+        pose_net = net.eval().pose_net
+    results = {}
+    for k in args.steps:
+        rows = {"two_view": [], "posenet": []}
+        ok_count = total = 0
+        for scene, seed in SEQUENCES:
+            seq = render_sequence(scene=scene, frames=args.frames, size=tuple(args.size), seed=seed)
+            T = seq.world_from_camera
+            if pose_net is not None:
+                ims = torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255
+                with torch.no_grad():
+                    later_from_earlier = pose_net(ims[:-k], ims[k:]).double().numpy()
+            for a in range(len(seq.images) - k):
+                true = np.linalg.inv(T[a + k]) @ T[a]
+                if np.linalg.norm(true[:3, 3]) < 0.5:
+                    continue
+                total += 1
+                est = relative_pose(seq.images[a], seq.images[a + k], seq.K)
+                if est.ok:
+                    ok_count += 1
+                    rows["two_view"].append((*errors(true, est.b_from_a), 0.0, 0.0))
+                if pose_net is not None:
+                    e = later_from_earlier[a]
+                    rows["posenet"].append(
+                        (*errors(true, e), np.linalg.norm(true[:3, 3]), np.linalg.norm(e[:3, 3]))
+                    )
+        res = {"pairs": total, "two_view_ok": ok_count}
+        for name, r in rows.items():
+            if not r:
+                continue
+            r = np.array(r)
+            res[name] = {
+                "rotation_error_deg_mean": float(r[:, 0].mean()),
+                "translation_direction_error_deg_median": float(np.median(r[:, 1])),
+                "translation_direction_error_deg_p80": float(np.percentile(r[:, 1], 80)),
+            }
+            if name == "posenet":
+                res[name]["length_correlation"] = float(np.corrcoef(r[:, 2], r[:, 3])[0, 1])
+        results[f"step{k}"] = res
+        print(f"step {k}: {json.dumps(res)}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(
+        json.dumps({"size": args.size, "checkpoint": args.checkpoint, "results": results}, indent=2)
+    )
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
