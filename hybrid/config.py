@@ -71,6 +71,9 @@ class LossConfig:
     # Not in the paper: pull of the student's PoseNet toward classical two-view poses (DIS flow + essential
     # matrix, geometry.two_view), rotation and translation direction only (0 = off).
     pose_prior: float = 0.0
+    # Warp the photometric term with the prior's rotation and direction and the PoseNet's length (needs
+    # pose_prior > 0; see learning.model._prior_with_predicted_length).
+    pose_prior_in_photometric: bool = False
     ssim_alpha: float = 0.85
 
 
@@ -151,7 +154,7 @@ def _cpu() -> TrainConfig:
     # Frame steps up to 3: at ~1 mm per frame the far lumen shows < 0.5 px of parallax at 128x96.
     cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6, frame_step_max=3)
     cfg.model = ModelConfig(num_bins=32, num_keypoints=384, pose_init="teacher")
-    cfg.loss = LossConfig(pose_prior=0.1)
+    cfg.loss = LossConfig(pose_prior=1.0, pose_prior_in_photometric=True)
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(flow_max_steps=100, depth_max_steps=300, lr=2e-4, batch_size=4)
     cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 10, 200, 100
@@ -300,6 +303,10 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     lo, hi = cfg.loss.scale_band_mm
     if not 0 < lo <= hi:
         raise ConfigError(f"{source}: need 0 < loss.scale_band_mm[0] <= loss.scale_band_mm[1]")
+    if cfg.loss.pose_prior_in_photometric and cfg.loss.pose_prior <= 0:
+        raise ConfigError(
+            f"{source}: loss.pose_prior_in_photometric needs loss.pose_prior > 0 (the prior is computed then)"
+        )
     if cfg.data.frame_step_max < 1 or cfg.teacher.frame_step_max < 1:
         raise ConfigError(f"{source}: data.frame_step_max and teacher.frame_step_max must be >= 1")
     if cfg.optim.batch_size < 1:

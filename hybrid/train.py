@@ -155,6 +155,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             cost_volume_chunk=m.cost_volume_chunk or None,
             translation_scale=m.translation_scale,
             scale_band=tuple(cfg.loss.scale_band_mm),
+            prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,
             ablation=ablation_of(cfg),
         )
     )

@@ -55,7 +55,30 @@ class ModelSettings:
     cost_volume_chunk: int | None = None  # None: sized automatically
     translation_scale: float = 100.0
     scale_band: tuple[float, float] = (20.0, 80.0)  # mm: where the gauge term lets the depth scale roam
+    # The photometric term warps with the classical two-view rotation and translation direction (where the
+    # batch's prior is valid) and only the PoseNet's translation length; see photometric_term.
+    prior_pose_in_photometric: bool = False
     ablation: Ablation = field(default_factory=Ablation)
+
+
+def _prior_with_predicted_length(
+    predicted: torch.Tensor, prior: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
+    """``B,S,4,4`` poses: the prior's rotation and translation direction scaled by the predicted translation's
+    length where ``valid`` (``B,S``), the prediction elsewhere.
+
+    Depth and pose co-adapt under self-supervision: on the cpu runs the PoseNet drifted to 20-50 degrees of
+    translation-direction error while the depth flattened to fit it. Warping with the classical direction
+    (about 7-11 degrees off on synthetic frames) breaks that loop; the PoseNet's length still sets the scale
+    (the gradient reaches it) and the pose-prior term trains its direction for inference.
+    """
+    prior = prior.to(predicted.dtype).detach()
+    direction = prior[..., :3, 3] / prior[..., :3, 3].norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    length = predicted[..., :3, 3].norm(dim=-1, keepdim=True)
+    mixed = torch.cat(
+        [torch.cat([prior[..., :3, :3], (direction * length).unsqueeze(-1)], -1), prior[..., 3:, :]], -2
+    )
+    return torch.where(valid.bool().view(*valid.shape, 1, 1), mixed, predicted)
 
 
 class MultiFrameDepthModel(nn.Module):
@@ -150,6 +173,10 @@ class MultiFrameDepthModel(nn.Module):
         offsets = batch["offsets"][0]
         sources = images[:, src_idx]  # B,S,3,H,W
         src_from_tgt = torch.stack([poses[int(offsets[i])] for i in src_idx], 1)
+        if self.settings.prior_pose_in_photometric and "pose_prior" in batch:
+            src_from_tgt = _prior_with_predicted_length(
+                src_from_tgt, batch["pose_prior"], batch["pose_prior_valid"]
+            )
         scales = self.depth_net.scales
         mode = self.settings.ablation.photometric_mode
         support = None

@@ -77,6 +77,25 @@ def test_pose_prior_term_pulls_only_the_pose_net():
     assert grads == {"pose_net"}
 
 
+def test_prior_pose_takes_rotation_and_direction_from_the_prior_and_length_from_the_net():
+    from geometry.camera import pose_from_axis_angle
+    from learning.model import _prior_with_predicted_length
+
+    predicted = pose_from_axis_angle(
+        torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]]), torch.tensor([[3.0, 0, 4], [0, 2.0, 0]])
+    )
+    predicted = predicted.view(1, 2, 4, 4).requires_grad_(True)
+    prior = pose_from_axis_angle(torch.tensor([[0.0, 0.0, 0.05]] * 2), torch.tensor([[0.0, 0, 1]] * 2)).view(
+        1, 2, 4, 4
+    )
+    mixed = _prior_with_predicted_length(predicted, prior, torch.tensor([[True, False]]))
+    torch.testing.assert_close(mixed[0, 0, :3, :3], prior[0, 0, :3, :3])
+    torch.testing.assert_close(mixed[0, 0, :3, 3], torch.tensor([0.0, 0.0, 5.0]))  # |(3, 0, 4)| = 5
+    torch.testing.assert_close(mixed[0, 1], predicted[0, 1])
+    mixed[0, 0, 2, 3].backward()
+    assert predicted.grad[0, 0, :3, 3].abs().sum() > 0 and predicted.grad[0, 0, :3, :3].abs().sum() == 0
+
+
 def test_training_step_updates_learned_range_only_in_train_mode():
     model = MultiFrameDepthModel(ModelSettings(num_bins=8))
     r = model.depth_net.cost_volume.depth_range
