@@ -2,7 +2,7 @@
 
 Used as a pose prior while training (``hybrid.data.samples``, ``learning.losses.pose_prior_loss``): from
 scratch on a CPU budget a PoseNet learns from the photometric loss alone far too slowly (after 1000 steps its
-translation direction was off by 20-50 degrees on synthetic frames, while this estimate is off by ~9 at a
+translation direction was off by 20-50 degrees on synthetic frames, while this estimate is off by ~7 at a
 3-frame step; ``benchmarks/two_view_pose.py``). The translation comes out as a unit direction: a single view
 pair has no scale.
 

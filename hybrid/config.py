@@ -154,7 +154,7 @@ def _cpu() -> TrainConfig:
     # Frame steps up to 3: at ~1 mm per frame the far lumen shows < 0.5 px of parallax at 128x96.
     cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6, frame_step_max=3)
     cfg.model = ModelConfig(num_bins=32, num_keypoints=384, pose_init="teacher")
-    cfg.loss = LossConfig(pose_prior=1.0, pose_prior_in_photometric=True)
+    cfg.loss = LossConfig(pose_prior=1.0)
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(flow_max_steps=100, depth_max_steps=300, lr=2e-4, batch_size=4)
     cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 10, 200, 100

@@ -85,7 +85,11 @@ def test_smoke_preset_learns(tmp_path):
     assert after < 0.9 * before, (float(before), float(after))
     # model.pose_init=teacher: the student's PoseNet started from the teacher's and moved little from it.
     teacher = load_checkpoint(out / "checkpoints" / "teacher_last.pt", kind="teacher")["model"]
-    keys = [k for k in ckpt["model"] if k.startswith("pose_net.") and ckpt["model"][k].is_floating_point()]
+    keys = [
+        k
+        for k in ckpt["model"]
+        if k.startswith("pose_net.") and ckpt["model"][k].is_floating_point() and "running_" not in k
+    ]  # weights only: BatchNorm statistics move fast and say nothing about the initialisation
 
     def dist(state):
         return sum(float((state[k] - teacher[k]).square().sum()) for k in keys) ** 0.5
