@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geometry.trajectory import rotation_angle
 from geometry.two_view import relative_pose
 from hybrid.synth import render_sequence
 
@@ -26,8 +27,7 @@ SEQUENCES = (("lumen", 1000), ("surface", 1001), ("lumen", 1002), ("surface", 10
 
 
 def errors(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:
-    dR = true[:3, :3].T @ est[:3, :3]
-    rot = math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    rot = math.degrees(float(rotation_angle(true[:3, :3].T @ est[:3, :3])))
     a, b = true[:3, 3], est[:3, 3]
     cos = a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-12)
     return rot, math.degrees(math.acos(np.clip(cos, -1, 1)))

@@ -165,14 +165,18 @@ class MultiFrameDepthModel(nn.Module):
             src_from_tgt = torch.where(static.view(B, 1, 1, 1), eye, src_from_tgt)
         return sources, src_from_tgt, batch["lookup_valid"].bool(), batch["zero_cv"].bool()
 
+    @staticmethod
+    def _loss_source_poses(batch: dict, poses: dict[int, torch.Tensor]) -> torch.Tensor:
+        """``src_from_tgt`` ``B,S,4,4`` of the loss sources (t-1, t+1), from the poses keyed by offset."""
+        offsets = batch["offsets"][0]
+        return torch.stack([poses[int(offsets[i])] for i in batch["loss_sources"][0]], 1)
+
     def photometric_term(self, batch: dict, outputs: dict, poses: dict[int, torch.Tensor]) -> torch.Tensor:
         """Patch (learnable or fixed) or per-pixel photometric loss, averaged over the decoder scales."""
         images, K, mask = batch["images"], batch["K"], batch["mask"]
         target = images[:, 0]
-        src_idx = batch["loss_sources"][0]
-        offsets = batch["offsets"][0]
-        sources = images[:, src_idx]  # B,S,3,H,W
-        src_from_tgt = torch.stack([poses[int(offsets[i])] for i in src_idx], 1)
+        sources = images[:, batch["loss_sources"][0]]  # B,S,3,H,W
+        src_from_tgt = self._loss_source_poses(batch, poses)
         if self.settings.prior_pose_in_photometric and "pose_prior" in batch:
             src_from_tgt = _prior_with_predicted_length(
                 src_from_tgt, batch["pose_prior"], batch["pose_prior_valid"]
@@ -253,9 +257,9 @@ class MultiFrameDepthModel(nn.Module):
                 raise ValueError(
                     "the pose prior is on but the batch has no 'pose_prior' (TripletDataset pose_prior)"
                 )
-            offsets = batch["offsets"][0]
-            predicted = torch.stack([poses[int(offsets[i])] for i in batch["loss_sources"][0]], 1)
-            terms["pose_prior"] = pose_prior_loss(predicted, batch["pose_prior"], batch["pose_prior_valid"])
+            terms["pose_prior"] = pose_prior_loss(
+                self._loss_source_poses(batch, poses), batch["pose_prior"], batch["pose_prior_valid"]
+            )
         if ablation.cross_teaching:
             if teacher is None:
                 raise ValueError(

@@ -55,8 +55,7 @@ def main() -> None:
         support = model.patchmatch(out["penultimate"], batch["keypoints_xy"])
         images = batch["images"]
         loss_sources = images[:, batch["loss_sources"][0]]
-        offsets = batch["offsets"][0]
-        student_pose = torch.stack([poses[int(offsets[i])] for i in batch["loss_sources"][0]], 1)
+        student_pose = model._loss_source_poses(batch, poses)
         depth = out["depth"]
         gt = batch["depth_gt"].clamp(min=1.0)
         med = depth.flatten(1).median(1).values.view(-1, 1, 1, 1)

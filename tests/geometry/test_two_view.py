@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
+from geometry.trajectory import rotation_angle
 from geometry.two_view import relative_pose
 from hybrid.synth import render_sequence
 
 
 def _angles(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:
-    dR = true[:3, :3].T @ est[:3, :3]
-    rot = math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    rot = math.degrees(float(rotation_angle(true[:3, :3].T @ est[:3, :3])))
     a, b = true[:3, 3], est[:3, 3]
     return rot, math.degrees(math.acos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
 
