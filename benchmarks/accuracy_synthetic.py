@@ -45,6 +45,13 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--views", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--seed-start",
+        type=int,
+        default=1000,
+        help="first sequence seed (default 1000: held out; 0 with --frames 60 scores the cpu preset's training "
+        "sequences, to measure the generalisation gap)",
+    )
     p.add_argument("--teacher", help="also score this single-frame teacher checkpoint (teacher_last.pt)")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "accuracy_synthetic.json"))
     args = p.parse_args()
@@ -66,7 +73,7 @@ def main() -> None:
         preds["teacher (single frame)"] = []
     for i in tqdm(range(args.sequences), desc="held-out sequences"):
         scene = ("lumen", "surface")[i % 2]
-        seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=1000 + i)
+        seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=args.seed_start + i)
         gts += list(seq.depths)
         scenes += [scene] * len(seq.depths)
         with torch.no_grad():
@@ -107,6 +114,7 @@ def main() -> None:
                 "views": args.views,
                 "sequences": args.sequences,
                 "frames": args.frames,
+                "seed_start": args.seed_start,
                 "size": list(size),
                 "results": plain(results),
                 "by_scene": plain(by_scene),

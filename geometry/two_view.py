@@ -8,16 +8,22 @@ pair has no scale.
 
 Convention: ``relative_pose(img_a, img_b, K)`` returns ``b_from_a`` (points in camera a to camera b), the
 direction of ``src_from_tgt`` when ``a`` is the target.
+
+:func:`fit_translation_length` gives the pair its missing length: the one that makes a depth map of frame a
+(a network's prediction, in its own scale) reproduce the flow correspondences under the rotation and the
+direction. Warping with that pose trains the depth map's shape without a PoseNet in the loop.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import torch
+import torch.nn.functional as F
 
-__all__ = ["TwoViewPose", "relative_pose"]
+__all__ = ["TwoViewPose", "relative_pose", "fit_translation_length"]
 
 
 @dataclass(frozen=True)
@@ -28,12 +34,16 @@ class TwoViewPose:
         (too little flow, too few points, RANSAC failure).
     ok: the estimate is trustworthy: enough flow to see parallax and enough RANSAC inliers.
     median_flow: median flow magnitude in pixels; inlier_ratio: RANSAC inliers / correspondences.
+    points_a, points_b: ``N,2`` float32 pixel correspondences (x, y) that the pose explains (the inliers of
+        the pose, at most ``max_points``, a fixed sample); ``0,2`` when no pose was fitted.
     """
 
     b_from_a: np.ndarray
     ok: bool
     median_flow: float
     inlier_ratio: float
+    points_a: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    points_b: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -54,6 +64,7 @@ def relative_pose(
     min_inlier_ratio: float = 0.5,
     ransac_threshold: float = 0.5,
     max_homography_ratio: float = 0.9,
+    max_points: int = 256,
 ) -> TwoViewPose:
     """Relative pose ``b_from_a`` of two frames ``H,W,3`` (uint8, or float in [0, 1]) with intrinsics ``K``.
 
@@ -98,4 +109,72 @@ def relative_pose(
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = R, t.ravel() / max(np.linalg.norm(t), 1e-12)
     ok = ratio >= min_inlier_ratio and h_ratio < max_homography_ratio * ratio
-    return TwoViewPose(out, ok, median_flow, ratio)
+    keep = np.flatnonzero(pose_inliers.ravel() > 0)
+    if len(keep) > max_points:  # a fixed, spread-out subset: every n-th inlier in raster order
+        keep = keep[np.linspace(0, len(keep) - 1, max_points).round().astype(int)]
+    return TwoViewPose(
+        out, ok, median_flow, ratio, p_a[keep].astype(np.float32), p_b[keep].astype(np.float32)
+    )
+
+
+def fit_translation_length(
+    depth: torch.Tensor,
+    points_a: torch.Tensor,
+    points_b: torch.Tensor,
+    b_from_a: torch.Tensor,
+    K: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    iterations: int = 4,
+    scale_px: float = 1.0,
+) -> torch.Tensor:
+    """Length of the translation of ``b_from_a`` that makes ``depth`` of frame a explain the correspondences.
+
+    A point ``x_a`` with depth ``d`` back-projects to ``X = d K^-1 x_a``; in b it lands at
+    ``pi(K (R X + s t))`` with the unit direction ``t``. The reprojection equations are linear in the length
+    ``s``, solved in closed form by iteratively reweighted least squares (Cauchy weights, ``scale_px``) on
+    residuals normalised to pixels. Scaling ``depth`` scales the result by the same factor.
+
+    Args: depth ``B,1,H,W`` (> 0) of frame a; points_a, points_b ``B,N,2`` pixels (x, y); b_from_a ``B,4,4``
+    with unit (or any) translation direction; K ``B,3,3``; weights ``B,N`` (0 = padding) or None.
+    Returns: ``B`` lengths (>= 0, in the unit of ``depth``; 0 where no point has weight). No gradient flows
+    to ``depth`` through the fit, so call it with a detached depth.
+    """
+    if depth.ndim != 4 or depth.shape[1] != 1:
+        raise ValueError(f"depth must be B,1,H,W, got {tuple(depth.shape)}")
+    B, _, H, W = depth.shape
+    if (
+        points_a.shape != points_b.shape
+        or points_a.ndim != 3
+        or points_a.shape[0] != B
+        or points_a.shape[2] != 2
+    ):
+        raise ValueError(
+            f"points_a and points_b must both be B,N,2 with B = {B}, got {tuple(points_a.shape)} and "
+            f"{tuple(points_b.shape)}"
+        )
+    if b_from_a.shape != (B, 4, 4) or K.shape != (B, 3, 3):
+        raise ValueError(
+            f"b_from_a must be {B},4,4 and K {B},3,3, got {tuple(b_from_a.shape)}, {tuple(K.shape)}"
+        )
+    depth = depth.detach()
+    w0 = points_a.new_ones(points_a.shape[:2]) if weights is None else weights.to(points_a.dtype)
+    grid = torch.stack([points_a[..., 0] / (W - 1) * 2 - 1, points_a[..., 1] / (H - 1) * 2 - 1], -1)
+    d = F.grid_sample(depth, grid[:, :, None].to(depth.dtype), align_corners=True)[:, 0, :, 0]  # B,N
+    homogeneous = torch.cat([points_a, torch.ones_like(points_a[..., :1])], -1)
+    X = d[..., None] * (homogeneous @ torch.linalg.inv(K).transpose(-1, -2))  # B,N,3 in camera a
+    q = X @ (K @ b_from_a[:, :3, :3]).transpose(-1, -2)  # K R X
+    w = (K @ b_from_a[:, :3, 3:])[:, None, :, 0]  # K t, B,1,3
+    z = q[..., 2].clamp(min=1e-9)
+    # x_b (q_z + s w_z) = q_x + s w_x  ->  s c = e, both divided by q_z so the residual is in pixels.
+    c = torch.cat(
+        [(points_b[..., 0] * w[..., 2] - w[..., 0]) / z, (points_b[..., 1] * w[..., 2] - w[..., 1]) / z], 1
+    )
+    e = torch.cat([q[..., 0] / z - points_b[..., 0], q[..., 1] / z - points_b[..., 1]], 1)
+    valid = ((d > 0) & (q[..., 2] > 0)).to(c.dtype) * w0
+    weight = torch.cat([valid, valid], 1)
+    length = c.new_zeros(B)
+    for _ in range(max(1, iterations)):
+        length = (weight * c * e).sum(1) / (weight * c * c).sum(1).clamp(min=1e-12)
+        residual = c * length[:, None] - e
+        weight = torch.cat([valid, valid], 1) / (1.0 + (residual / scale_px) ** 2)
+    return length.clamp(min=0.0)

@@ -6,9 +6,11 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
+from geometry.camera import pixel_grid
 from geometry.trajectory import rotation_angle
-from geometry.two_view import relative_pose
+from geometry.two_view import fit_translation_length, relative_pose
 from hybrid.synth import render_sequence
 
 
@@ -75,3 +77,88 @@ def test_bad_inputs():
         relative_pose(img, img, np.eye(4))
     with pytest.raises(ValueError, match="H,W,3"):
         relative_pose(img[..., 0], img[..., 0], np.eye(3))
+
+
+def _project(depth, b_from_a, K, points_a):
+    """Exact pixels in b of points_a (B,N,2) with depth (B,1,H,W) sampled at integer pixels."""
+    xs, ys = points_a[..., 0].long(), points_a[..., 1].long()
+    d = torch.stack([depth[i, 0, ys[i], xs[i]] for i in range(depth.shape[0])])
+    h = torch.cat([points_a, torch.ones_like(points_a[..., :1])], -1)
+    X = d[..., None] * (h @ torch.linalg.inv(K).transpose(-1, -2))
+    Y = X @ b_from_a[:, :3, :3].transpose(-1, -2) + b_from_a[:, None, :3, 3]
+    p = Y @ K.transpose(-1, -2)
+    return p[..., :2] / p[..., 2:]
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_translation_length_is_recovered_exactly_and_scales_with_depth(batch):
+    g = torch.Generator().manual_seed(0)
+    H, W = 24, 32
+    K = torch.tensor([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]], dtype=torch.float64).expand(batch, 3, 3)
+    depth = 20 + 30 * torch.rand(batch, 1, H, W, generator=g, dtype=torch.float64)
+    angle = 0.05
+    R = torch.tensor(
+        [[math.cos(angle), 0, math.sin(angle)], [0, 1, 0], [-math.sin(angle), 0, math.cos(angle)]],
+        dtype=torch.float64,
+    )
+    b_from_a = torch.eye(4, dtype=torch.float64).repeat(batch, 1, 1)
+    b_from_a[:, :3, :3] = R
+    direction = torch.nn.functional.normalize(torch.randn(batch, 3, generator=g, dtype=torch.float64), dim=1)
+    lengths = 0.5 + 3 * torch.rand(batch, generator=g, dtype=torch.float64)
+    true = b_from_a.clone()
+    true[:, :3, 3] = direction * lengths[:, None]
+    points_a = pixel_grid(H, W, dtype=torch.float64).reshape(-1, 2)[::7].expand(batch, -1, 2).contiguous()
+    points_b = _project(depth, true, K, points_a)
+    unit = b_from_a.clone()
+    unit[:, :3, 3] = direction
+    fitted = fit_translation_length(depth, points_a, points_b, unit, K)
+    torch.testing.assert_close(fitted, lengths, rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(fit_translation_length(2 * depth, points_a, points_b, unit, K), 2 * lengths)
+    # An outlier correspondence barely moves the robust fit; zero-weight padding is ignored.
+    corrupted = points_b.clone()
+    corrupted[:, 0] += 15.0
+    torch.testing.assert_close(
+        fit_translation_length(depth, points_a, corrupted, unit, K), lengths, rtol=2e-2, atol=0
+    )
+    weights = torch.ones(points_a.shape[:2], dtype=torch.float64)
+    weights[:, 0] = 0
+    torch.testing.assert_close(
+        fit_translation_length(depth, points_a, corrupted, unit, K, weights=weights),
+        lengths,
+        rtol=1e-6,
+        atol=1e-9,
+    )
+
+
+def test_translation_length_of_rendered_pairs_with_the_true_depth():
+    """The pose's own correspondences, the true depth and the estimated direction give the true length."""
+    seq = render_sequence(scene="lumen", frames=24, size=(128, 96), seed=1000)
+    T, K = seq.world_from_camera, torch.from_numpy(seq.K).float()[None]
+    ratios = []
+    for a in range(0, len(seq.images) - 3, 2):
+        true = np.linalg.inv(T[a + 3]) @ T[a]
+        est = relative_pose(seq.images[a], seq.images[a + 3], seq.K)
+        if not est.ok:
+            continue
+        assert est.points_a.shape == est.points_b.shape and 16 <= len(est.points_a) <= 256
+        fitted = fit_translation_length(
+            torch.from_numpy(seq.depths[a])[None, None],
+            torch.from_numpy(est.points_a)[None],
+            torch.from_numpy(est.points_b)[None],
+            torch.from_numpy(est.b_from_a).float()[None],
+            K,
+        )
+        ratios.append(float(fitted) / np.linalg.norm(true[:3, 3]))
+    assert len(ratios) >= 3
+    assert abs(np.median(ratios) - 1) < 0.1 and max(abs(r - 1) for r in ratios) < 0.3, ratios
+
+
+def test_translation_length_bad_inputs():
+    depth, K, pose = torch.ones(1, 1, 8, 8), torch.eye(3)[None], torch.eye(4)[None]
+    pts = torch.zeros(1, 4, 2)
+    with pytest.raises(ValueError, match="B,1,H,W"):
+        fit_translation_length(depth[0], pts, pts, pose, K)
+    with pytest.raises(ValueError, match="B,N,2"):
+        fit_translation_length(depth, pts, pts[:, :3], pose, K)
+    with pytest.raises(ValueError, match="4,4"):
+        fit_translation_length(depth, pts, pts, pose[:, :3], K)
