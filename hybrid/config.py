@@ -126,6 +126,11 @@ class TeacherConfig:
     lr: float = 1e-4
     batch_size: int = 12
     frame_step_max: int = 1  # the teacher's own data.frame_step_max
+    # Not in AF-SfMLearner: "posenet" (its own), "two_view" or "two_view_drop": warp the pairs that have a
+    # trustworthy classical two-view pose with it, length fitted to the depth (learning.teacher); the other
+    # pairs use the PoseNet or are dropped. pose_fit pulls the PoseNet toward the fitted pose.
+    pose_source: str = "posenet"
+    pose_fit: float = 1.0
 
 
 @dataclass
@@ -292,6 +297,8 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
     if cfg.model.pose_init not in ("random", "teacher"):
         raise ConfigError(f"{source}: model.pose_init must be 'random' or 'teacher'")
+    if cfg.teacher.pose_source not in ("posenet", "two_view", "two_view_drop"):
+        raise ConfigError(f"{source}: teacher.pose_source must be 'posenet', 'two_view' or 'two_view_drop'")
     if cfg.ablation.patch not in ("pixel", "fixed", "learnable"):
         raise ConfigError(f"{source}: ablation.patch must be 'pixel', 'fixed' or 'learnable'")
     if not 0 < cfg.model.d_min_init < cfg.model.d_max_init:

@@ -169,8 +169,11 @@ def build_teacher(cfg: TrainConfig) -> AFTeacher:
         translation_scale=m.translation_scale,
         pretrained_path=m.pretrained_path or None,
         loss_weights=TeacherLossWeights(
-            scale_band=cfg.loss.scale_band, scale_band_mm=tuple(cfg.loss.scale_band_mm)
+            scale_band=cfg.loss.scale_band,
+            scale_band_mm=tuple(cfg.loss.scale_band_mm),
+            pose_fit=cfg.teacher.pose_fit,
         ),
+        pose_source=cfg.teacher.pose_source,
     )
 
 
@@ -189,6 +192,9 @@ class _StudentStep(nn.Module):
         return total
 
 
+_PRIOR_KEYS = ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
+
+
 class _TeacherStep(nn.Module):
     def __init__(self, teacher: AFTeacher):
         super().__init__()
@@ -200,8 +206,11 @@ class _TeacherStep(nn.Module):
         images = batch["images"]
         src = batch["loss_sources"][0]
         offsets = batch["offsets"][0, src]
+        prior = None
+        if "pose_prior" in batch:  # the batch's two-view poses of the loss sources (TripletDataset order)
+            prior = {k: batch[k] for k in _PRIOR_KEYS}
         total, self.log = self.teacher.teacher_losses(
-            images[:, 0], images[:, src], offsets, batch["K"], self.stage, batch["mask"]
+            images[:, 0], images[:, src], offsets, batch["K"], self.stage, batch["mask"], prior
         )
         return total
 
@@ -442,7 +451,7 @@ def train_teacher(loop: Loop, cfg: TrainConfig, resume: bool) -> AFTeacher:
         load_state_strict(teacher, ckpt["model"], last)
     step_module = _TeacherStep(teacher)
     loop.dataset.frame_step_max = tc.frame_step_max
-    loop.dataset.pose_prior = False  # the teacher does not use it
+    loop.dataset.pose_prior = tc.pose_source != "posenet"
     for stage, first, stop in (("flow", 0, flow_steps), ("depth", flow_steps, total)):
         if ckpt is not None and int(ckpt["step"]) >= stop:
             continue

@@ -22,6 +22,15 @@ Stage-wise training (AF-SfMLearner's trainer alternates the two per batch; the t
   the depth-and-pose-warped source and the refined target (masked), the transform constraint
   |refined - registered|, the appearance residual's smoothness (edge-aware on the target-registration
   residual), and edge-aware smoothness of the mean-normalised disparity.
+
+Not in AF-SfMLearner: ``pose_source="two_view"`` warps each pair that has a trustworthy classical two-view
+pose (``geometry.two_view``: rotation and direction from the essential matrix) with that pose, its length
+fitted to the current (detached) depth map by :func:`geometry.two_view.fit_translation_length`; the other
+pairs use the PoseNet ("two_view") or are left out ("two_view_drop"). The PoseNet then learns that pose (the
+``pose_fit`` term: rotation and direction chords plus the log-length gap). With the true poses the
+depth-stage loss trains this depth net to Abs Rel 0.10-0.14 on held-out synthetic frames in 300 steps, with
+its own PoseNet it peaked at 0.19 and then degraded (depth and pose co-adapt); the classical pose plus fitted
+length got 0.13.
 Frozen sub-networks run in evaluation mode under ``torch.no_grad`` inside :meth:`AFTeacher.teacher_losses`,
 so a stage's loss sends gradient to that stage's networks only, whatever mode the caller left them in.
 """
@@ -41,9 +50,10 @@ from torch import nn
 
 from geometry.camera import pixel_grid
 from geometry.photometric import edge_aware_smoothness, photometric_error
+from geometry.two_view import fit_translation_length
 from geometry.warp import pixels_to_grid, warp_image
 from learning.depth_net import Conv3x3, ConvBlock, DepthDecoder, disp_to_depth, init_disparity_bias
-from learning.losses import scale_band_loss
+from learning.losses import pose_prior_loss, scale_band_loss
 from learning.pose_net import PoseNet
 from learning.resnet import ResNetEncoder
 
@@ -62,6 +72,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 Stage = Literal["flow", "depth"]
+POSE_SOURCES = ("posenet", "two_view", "two_view_drop")
 _SIZE_MULTIPLE = 32  # five stride-2 encoder stages; the decoders' x2 upsampling must land on the skips
 
 
@@ -78,6 +89,8 @@ class TeacherLossWeights:
     # run with frame steps up to 3 saturated at max_depth (300 mm) everywhere within 300 depth steps.
     scale_band: float = 0.1
     scale_band_mm: tuple[float, float] = (20.0, 80.0)
+    # Not in AF-SfMLearner: with pose_source "two_view*", pull of the PoseNet toward the fitted classical pose.
+    pose_fit: float = 1.0
 
 
 class FieldDecoder(nn.Module):
@@ -291,6 +304,8 @@ class AFTeacher(nn.Module):
         pretrained_path: optional local torchvision ResNet-18 ``.pth`` for all four encoders.
         loss_weights: :class:`TeacherLossWeights`.
         occlusion_threshold: splatted weight above which a target pixel counts as unoccluded.
+        pose_source: "posenet" (AF-SfMLearner), "two_view" or "two_view_drop" (see the module docstring; the
+            depth stage then needs the ``prior`` of :meth:`teacher_losses`).
     """
 
     def __init__(
@@ -302,10 +317,14 @@ class AFTeacher(nn.Module):
         pretrained_path: str | Path | None = None,
         loss_weights: TeacherLossWeights | None = None,
         occlusion_threshold: float = 0.95,
+        pose_source: str = "posenet",
     ):
         super().__init__()
         if not 0 < min_depth < max_depth:
             raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
+        if pose_source not in POSE_SOURCES:
+            raise ValueError(f"pose_source must be one of {POSE_SOURCES}, got {pose_source!r}")
+        self.pose_source = pose_source
         self.scales = tuple(sorted(scales))
         self.min_depth = float(min_depth)
         self.max_depth = float(max_depth)
@@ -415,6 +434,7 @@ class AFTeacher(nn.Module):
         K: torch.Tensor,
         stage: Stage,
         image_mask: torch.Tensor | None = None,
+        prior: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """AF-SfMLearner's losses of one stage, averaged over sources and scales.
 
@@ -425,6 +445,10 @@ class AFTeacher(nn.Module):
             K: ``B,3,3`` in pixels at H,W (used by the depth stage).
             stage: "flow" (trains ``flow_net`` only) or "depth" (trains depth, pose and appearance nets).
             image_mask: optional ``B,1,H,W`` field-of-view mask (1 = valid pixel).
+            prior: the classical two-view poses of the sources, needed by the depth stage when
+                ``pose_source`` is not "posenet": ``pose_prior`` ``B,V,4,4`` (unit translation),
+                ``pose_prior_valid`` ``B,V``, ``pose_prior_points`` ``B,V,2,N,2`` and ``pose_prior_weights``
+                ``B,V,N`` (:class:`hybrid.data.samples.TripletDataset` with ``pose_prior=True``).
         Returns: the weighted total (with graph) and a dict of the unweighted terms and "total" (floats).
         """
         self._check_image(target, "target")
@@ -454,13 +478,59 @@ class AFTeacher(nn.Module):
         if stage == "flow":
             return self._flow_stage_losses(target, sources, image_mask)
         if stage == "depth":
-            return self._depth_stage_losses(target, sources, is_later, K, image_mask)
+            if self.pose_source != "posenet":
+                self._check_prior(prior, B, sources.shape[1])
+            return self._depth_stage_losses(target, sources, is_later, K, image_mask, prior)
         raise ValueError(f"stage must be 'flow' or 'depth', got {stage!r}")
+
+    def _check_prior(self, prior: dict | None, B: int, V: int) -> None:
+        if prior is None:
+            raise ValueError(f"pose_source={self.pose_source!r} needs the two-view prior of every source")
+        shapes = {
+            "pose_prior": (B, V, 4, 4),
+            "pose_prior_valid": (B, V),
+            "pose_prior_weights": (B, V, None),
+            "pose_prior_points": (B, V, 2, None, 2),
+        }
+        for key, shape in shapes.items():
+            got = tuple(prior[key].shape) if key in prior else None
+            if (
+                got is None
+                or len(got) != len(shape)
+                or any(a is not None and a != b for a, b in zip(shape, got))
+            ):
+                raise ValueError(f"prior[{key!r}] must be {shape} (None = any), got {got}")
+
+    def _fitted_prior(self, depth: torch.Tensor, prior: dict, v: int, K: torch.Tensor) -> torch.Tensor:
+        """Source ``v``'s classical pose ``B,4,4`` with its length fitted to ``depth`` (detached)."""
+        pose = prior["pose_prior"][:, v].to(depth.dtype)
+        points = prior["pose_prior_points"][:, v].to(depth.dtype)
+        length = fit_translation_length(
+            depth.detach(), points[:, 0], points[:, 1], pose, K, weights=prior["pose_prior_weights"][:, v]
+        )
+        fitted = pose.clone()
+        fitted[:, :3, 3] = pose[:, :3, 3] * length[:, None]
+        return fitted
 
     @staticmethod
     def _refine(target: torch.Tensor, residual: torch.Tensor, occlusion: torch.Tensor) -> torch.Tensor:
         """Brightness-corrected target: the residual applies only where the target is unoccluded."""
         return (target + _upsample(residual, tuple(target.shape[-2:])) * occlusion).clamp(0.0, 1.0)
+
+    @staticmethod
+    def _pose_fit(predicted: list, fitted: list, trusted: list) -> torch.Tensor:
+        """Rotation and direction chords (:func:`learning.losses.pose_prior_loss`) plus ``|log l - log l_fit|``
+        of the translation lengths, over the trusted pairs."""
+        predicted, fitted, trusted = (
+            torch.stack(predicted, 1),
+            torch.stack(fitted, 1),
+            torch.stack(trusted, 1),
+        )
+        chords = pose_prior_loss(predicted, fitted, trusted)
+        lengths = predicted[..., :3, 3].norm(dim=-1).clamp(min=1e-6).log()
+        gap = (lengths - fitted[..., :3, 3].norm(dim=-1).clamp(min=1e-6).log().detach()).abs()
+        weight = trusted.to(gap.dtype)
+        return chords + (gap * weight).sum() / weight.sum().clamp(min=1.0)
 
     def _flow_stage_losses(
         self, target: torch.Tensor, sources: torch.Tensor, mask: torch.Tensor
@@ -496,6 +566,7 @@ class AFTeacher(nn.Module):
         is_later: list[bool | torch.Tensor],
         K: torch.Tensor,
         mask: torch.Tensor,
+        prior: dict | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         w = self.loss_weights
         V = sources.shape[1]
@@ -503,12 +574,24 @@ class AFTeacher(nn.Module):
         terms = {
             k: target.new_zeros(()) for k in ("reprojection", "transform_constraint", "transform_smoothness")
         }
+        use_prior = self.pose_source != "posenet"
+        predicted, fitted, trusted = [], [], []
         for v in range(V):
             source = sources[:, v]
             with _frozen(self.flow_net):
                 _, flows, occlusion = self._flow_and_occlusion(target, source, mask)
                 registered = warp_with_flow(source, flows[self.scales[0]])
             src_from_tgt = self.pose_net.src_from_tgt(target, source, is_later[v])
+            pair_weight = torch.ones_like(occlusion)
+            if use_prior:
+                predicted.append(src_from_tgt)
+                fitted.append(self._fitted_prior(outputs[("depth", self.scales[0])], prior, v, K))
+                trusted.append(
+                    prior["pose_prior_valid"][:, v].bool() & (fitted[-1][:, :3, 3].norm(dim=-1) > 0)
+                )
+                src_from_tgt = torch.where(trusted[-1][:, None, None], fitted[-1], src_from_tgt)
+                if self.pose_source == "two_view_drop":
+                    pair_weight = trusted[-1].to(occlusion.dtype).view(-1, 1, 1, 1).expand_as(occlusion)
             residuals = self.appearance_net(registered, target)
             for s in self.scales:
                 warped, _ = warp_image(source, outputs[("depth", s)], src_from_tgt, K)
@@ -519,7 +602,7 @@ class AFTeacher(nn.Module):
                 # (paused camera, texture moving with it); otherwise depth collapses to infinity there.
                 automask = (reprojection < photometric_error(source, refined)).to(occlusion.dtype).detach()
                 terms["reprojection"] = terms["reprojection"] + _masked_mean(
-                    reprojection, occlusion * automask
+                    reprojection, occlusion * automask * pair_weight
                 )
                 constraint = (refined - registered).abs().mean(1, keepdim=True)
                 terms["transform_constraint"] = terms["transform_constraint"] + _masked_mean(
@@ -545,6 +628,11 @@ class AFTeacher(nn.Module):
         if w.scale_band > 0:
             terms["scale_band"] = scale_band_loss(outputs[("depth", self.scales[0])], w.scale_band_mm, mask)
             total = total + w.scale_band * terms["scale_band"]
+        if use_prior:
+            terms["pose_fit"] = self._pose_fit(predicted, fitted, trusted)
+            total = total + w.pose_fit * terms["pose_fit"]
         log = {k: float(t.detach()) for k, t in terms.items()}
+        if use_prior:
+            log["trusted_pairs"] = float(torch.stack(trusted).float().mean())
         log["total"] = float(total.detach())
         return total, log

@@ -24,7 +24,9 @@ from geometry.keypoints import select_keypoints
 from geometry.two_view import relative_pose
 from hybrid.data.sequence import Sequence, SequenceError
 
-__all__ = ["TripletDataset", "color_jitter"]
+__all__ = ["TripletDataset", "color_jitter", "PRIOR_POINTS"]
+
+PRIOR_POINTS = 256  # correspondences kept per pose prior (geometry.two_view.fit_translation_length)
 
 
 def color_jitter(images: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
@@ -60,7 +62,9 @@ class TripletDataset(Dataset):
             parallax per frame near the far centre; wider steps multiply the depth signal there (the model
             only sees the offsets' signs, so the step needs no other change).
         pose_prior: add ``pose_prior`` ``S,4,4`` (classical two-view ``src_from_tgt`` of the loss sources, unit
-            translation; :func:`geometry.two_view.relative_pose`) and ``pose_prior_valid`` ``S``. Cached.
+            translation; :func:`geometry.two_view.relative_pose`), ``pose_prior_valid`` ``S``, and the pose's
+            correspondences ``pose_prior_points`` ``S,2,N,2`` (target pixels, source pixels) with
+            ``pose_prior_weights`` ``S,N`` (0 = padding; N = ``PRIOR_POINTS``). Cached.
     """
 
     def __init__(
@@ -119,7 +123,8 @@ class TripletDataset(Dataset):
             self._cache[key] = im
         return im
 
-    def _prior(self, s: int, t: int, j: int, target, source, sample) -> tuple[torch.Tensor, bool]:
+    def _prior(self, s: int, t: int, j: int, target, source, sample) -> tuple:
+        """(src_from_tgt ``4,4``, valid, points ``2,N,2``, weights ``N``) of the pair, cached."""
         key = (s, t, j)
         if key not in self._prior_cache:
             est = relative_pose(
@@ -127,8 +132,18 @@ class TripletDataset(Dataset):
                 source.permute(1, 2, 0).numpy(),
                 sample["K"].numpy(),
                 mask=sample["mask"][0].numpy() > 0.5,
+                max_points=PRIOR_POINTS,
             )
-            self._prior_cache[key] = (torch.from_numpy(est.b_from_a).float(), bool(est.ok and j != t))
+            n = len(est.points_a)
+            points = torch.zeros(2, PRIOR_POINTS, 2)
+            points[0, :n], points[1, :n] = torch.from_numpy(est.points_a), torch.from_numpy(est.points_b)
+            weights = (torch.arange(PRIOR_POINTS) < n).float()
+            self._prior_cache[key] = (
+                torch.from_numpy(est.b_from_a).float(),
+                bool(est.ok and j != t),
+                points,
+                weights,
+            )
         return self._prior_cache[key]
 
     def frame_step(self, i: int, t: int, length: int) -> int:
@@ -176,8 +191,10 @@ class TripletDataset(Dataset):
             priors = [
                 self._prior(s, t, t + self.offsets[f] * step, images[0], images[f], sample) for f in (1, 2)
             ]
-            sample["pose_prior"] = torch.stack([p for p, _ in priors])
-            sample["pose_prior_valid"] = torch.tensor([ok for _, ok in priors])
+            sample["pose_prior"] = torch.stack([p[0] for p in priors])
+            sample["pose_prior_valid"] = torch.tensor([p[1] for p in priors])
+            sample["pose_prior_points"] = torch.stack([p[2] for p in priors])
+            sample["pose_prior_weights"] = torch.stack([p[3] for p in priors])
         if seq.has_depth:
             sample["depth_gt"] = torch.from_numpy(np.nan_to_num(seq.depth(t)).astype(np.float32))[None]
         if self.num_keypoints:

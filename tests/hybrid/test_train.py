@@ -279,6 +279,7 @@ def test_frame_steps_pick_frames_t_minus_k_t_t_plus_k_inside_the_sequence():
 
 def test_dataset_pose_prior_is_the_two_view_pose_of_each_loss_source():
     from geometry.two_view import relative_pose
+    from hybrid.data.samples import PRIOR_POINTS
 
     cfg = make_config("smoke")
     cfg.data.synth_frames = 8
@@ -296,5 +297,10 @@ def test_dataset_pose_prior_is_the_two_view_pose_of_each_loss_source():
         )
         np.testing.assert_allclose(sample["pose_prior"][f - 1].numpy(), est.b_from_a, atol=1e-6)
         assert bool(sample["pose_prior_valid"][f - 1]) == est.ok
+        n = len(est.points_a)
+        assert sample["pose_prior_points"].shape == (2, 2, PRIOR_POINTS, 2)
+        assert sample["pose_prior_weights"][f - 1].sum() == n
+        np.testing.assert_allclose(sample["pose_prior_points"][f - 1, 0, :n].numpy(), est.points_a)
+        np.testing.assert_allclose(sample["pose_prior_points"][f - 1, 1, :n].numpy(), est.points_b)
         assert (s, t, j) in ds._prior_cache
     assert "pose_prior" not in TripletDataset(seq, 64, 64, num_keypoints=0)[3]

@@ -300,3 +300,64 @@ def test_scale_band_pulls_a_teacher_at_max_depth_back():
     off = AFTeacher(min_depth=0.5, max_depth=300.0, loss_weights=TeacherLossWeights(scale_band=0.0))
     _, terms_off = off.teacher_losses(target, sources, (-1, 1), _intrinsics(B, H, W), "depth")
     assert "scale_band" not in terms_off
+
+
+# ------------------------------------------------------------------------------------ two-view pose source
+@pytest.fixture(scope="module")
+def prior_batch() -> dict:
+    """Two rendered lumen samples (3-frame steps) whose two-view poses are both trusted."""
+    from hybrid.data.samples import TripletDataset
+    from hybrid.data.sequence import Sequence
+    from hybrid.synth import render_sequence
+
+    r = render_sequence(scene="lumen", frames=16, size=(128, 96), seed=1000)
+    seq = Sequence(
+        images=r.images, K=r.K, depths=r.depths, world_from_camera=r.world_from_camera, mask=r.mask
+    )
+    ds = TripletDataset([seq], 128, 96, num_keypoints=0, color_aug=False, frame_step_max=3, pose_prior=True)
+    samples = [s for s in (ds[i] for i in range(3, len(ds) - 3)) if bool(s["pose_prior_valid"].all())]
+    assert len(samples) >= 2
+    return torch.utils.data.default_collate(samples[:2])
+
+
+def _prior_losses(t: AFTeacher, batch: dict) -> dict:
+    prior = {
+        k: batch[k] for k in ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
+    }
+    images = batch["images"]
+    _, terms = t.teacher_losses(
+        images[:, 0], images[:, 1:3], (-1, 1), batch["K"], "depth", batch["mask"], prior
+    )
+    return terms
+
+
+def test_two_view_pose_source_warps_with_the_fitted_prior_not_the_posenet(prior_batch):
+    torch.manual_seed(0)
+    teachers = {src: AFTeacher(pose_source=src) for src in ("two_view", "posenet")}
+    teachers["posenet"].load_state_dict(teachers["two_view"].state_dict())
+    before = {src: _prior_losses(t, prior_batch) for src, t in teachers.items()}
+    for t in teachers.values():
+        with torch.no_grad():
+            for p in t.pose_net.parameters():
+                p.add_(0.05 * torch.randn_like(p))
+    after = {src: _prior_losses(t, prior_batch) for src, t in teachers.items()}
+    # Every pair is trusted: the warp ignores the PoseNet, whose distance to the fitted pose is a loss term.
+    assert before["two_view"]["trusted_pairs"] == 1.0
+    assert after["two_view"]["reprojection"] == pytest.approx(before["two_view"]["reprojection"], rel=1e-5)
+    assert after["two_view"]["pose_fit"] != pytest.approx(before["two_view"]["pose_fit"], rel=1e-3)
+    assert after["posenet"]["reprojection"] != pytest.approx(before["posenet"]["reprojection"], rel=1e-3)
+    assert "pose_fit" not in before["posenet"]
+
+
+def test_two_view_drop_leaves_untrusted_pairs_out_and_needs_the_prior(prior_batch):
+    torch.manual_seed(0)
+    t = AFTeacher(pose_source="two_view_drop")
+    untrusted = dict(prior_batch, pose_prior_valid=torch.zeros_like(prior_batch["pose_prior_valid"]))
+    terms = _prior_losses(t, untrusted)
+    assert terms["trusted_pairs"] == 0.0 and terms["reprojection"] == 0.0 and terms["pose_fit"] == 0.0
+    assert _prior_losses(t, prior_batch)["reprojection"] > 0
+    images = prior_batch["images"]
+    with pytest.raises(ValueError, match="two-view prior"):
+        t.teacher_losses(images[:, 0], images[:, 1:3], (-1, 1), prior_batch["K"], "depth")
+    with pytest.raises(ValueError, match="pose_source"):
+        AFTeacher(pose_source="colmap")
