@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["TwoViewPose", "relative_pose", "fit_translation_length"]
+__all__ = ["TwoViewPose", "relative_pose", "fit_translation_length", "with_fitted_length"]
 
 
 @dataclass(frozen=True)
@@ -178,3 +178,25 @@ def fit_translation_length(
         residual = c * length[:, None] - e
         weight = torch.cat([valid, valid], 1) / (1.0 + (residual / scale_px) ** 2)
     return length.clamp(min=0.0)
+
+
+def with_fitted_length(
+    depth: torch.Tensor,
+    b_from_a: torch.Tensor,
+    points: torch.Tensor,
+    K: torch.Tensor,
+    weights: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``b_from_a`` ``B,4,4`` with its translation rescaled to :func:`fit_translation_length`'s length for
+    ``depth`` ``B,1,H,W`` (detached); points ``B,2,N,2`` (frame a's pixels, then frame b's), weights ``B,N``."""
+    if points.ndim != 4 or points.shape[1] != 2:
+        raise ValueError(f"points must be B,2,N,2, got {tuple(points.shape)}")
+    b_from_a = b_from_a.to(depth.dtype)
+    points = points.to(depth.dtype)
+    direction = b_from_a[:, :3, 3] / b_from_a[:, :3, 3].norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    unit = b_from_a.clone()
+    unit[:, :3, 3] = direction
+    length = fit_translation_length(depth, points[:, 0], points[:, 1], unit, K, weights=weights)
+    out = unit.clone()
+    out[:, :3, 3] = direction * length[:, None]
+    return out

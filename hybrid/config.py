@@ -74,6 +74,8 @@ class LossConfig:
     # Warp the photometric term with the prior's rotation and direction and the PoseNet's length (needs
     # pose_prior > 0; see learning.model._prior_with_predicted_length).
     pose_prior_in_photometric: bool = False
+    # ... with the PoseNet's translation length ("posenet") or one fitted to the depth ("fitted").
+    pose_prior_length: str = "posenet"
     ssim_alpha: float = 0.85
 
 
@@ -159,9 +161,21 @@ def _cpu() -> TrainConfig:
     # Frame steps up to 3: at ~1 mm per frame the far lumen shows < 0.5 px of parallax at 128x96.
     cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6, frame_step_max=3)
     cfg.model = ModelConfig(num_bins=32, num_keypoints=384, pose_init="teacher")
-    cfg.loss = LossConfig(pose_prior=1.0)
+    # Classical two-view poses in both stages (geometry.two_view): its own PoseNet held the teacher at Abs
+    # Rel 0.19-0.21 on held-out frames. The student leans on its teacher harder than the paper's 0.02: at
+    # this budget the sparse patch loss alone leaves it behind the teacher (README, "The cpu preset").
+    cfg.loss = LossConfig(
+        pose_prior=1.0, pose_prior_in_photometric=True, pose_prior_length="fitted", cross_teaching=0.5
+    )
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
-    cfg.teacher = TeacherConfig(flow_max_steps=100, depth_max_steps=300, lr=2e-4, batch_size=4)
+    cfg.teacher = TeacherConfig(
+        flow_max_steps=100,
+        depth_max_steps=300,
+        lr=2e-4,
+        batch_size=4,
+        frame_step_max=3,
+        pose_source="two_view_drop",
+    )
     cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 10, 200, 100
     return cfg
 
@@ -297,6 +311,8 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
     if cfg.model.pose_init not in ("random", "teacher"):
         raise ConfigError(f"{source}: model.pose_init must be 'random' or 'teacher'")
+    if cfg.loss.pose_prior_length not in ("posenet", "fitted"):
+        raise ConfigError(f"{source}: loss.pose_prior_length must be 'posenet' or 'fitted'")
     if cfg.teacher.pose_source not in ("posenet", "two_view", "two_view_drop"):
         raise ConfigError(f"{source}: teacher.pose_source must be 'posenet', 'two_view' or 'two_view_drop'")
     if cfg.ablation.patch not in ("pixel", "fixed", "learnable"):

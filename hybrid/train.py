@@ -156,6 +156,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             translation_scale=m.translation_scale,
             scale_band=tuple(cfg.loss.scale_band_mm),
             prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,
+            prior_length=cfg.loss.pose_prior_length,
             ablation=ablation_of(cfg),
         )
     )

@@ -273,6 +273,19 @@ def pose_prior_loss(
     return (per_pose * mask).sum() / mask.sum().clamp(min=1.0)
 
 
+def pose_fit_loss(
+    src_from_tgt: torch.Tensor, fitted: torch.Tensor, trusted: torch.Tensor | None = None
+) -> torch.Tensor:
+    """:func:`pose_prior_loss` plus the gap ``|log l - log l_fit|`` between the translation lengths, toward
+    classical poses whose length was fitted to the depth (:func:`geometry.two_view.with_fitted_length`), so
+    the PoseNet's length follows the depth scale. Args as :func:`pose_prior_loss`; returns a scalar."""
+    chords = pose_prior_loss(src_from_tgt, fitted, trusted)
+    length = src_from_tgt[..., :3, 3].norm(dim=-1).clamp(min=_EPS).log()
+    gap = (length - fitted[..., :3, 3].norm(dim=-1).clamp(min=_EPS).log().detach()).abs()
+    weight = torch.ones_like(gap) if trusted is None else trusted.to(gap.dtype)
+    return chords + (gap * weight).sum() / weight.sum().clamp(min=1.0)
+
+
 def min_reprojection_loss(
     target: torch.Tensor,
     warped: torch.Tensor,

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from geometry.two_view import with_fitted_length
 from geometry.warp import warp_image
 from learning.appearance import AppearanceSimulator
 from learning.depth_net import DepthNet, init_disparity_bias
@@ -26,6 +27,7 @@ from learning.losses import (
     LossWeights,
     cross_teaching_loss,
     min_reprojection_loss,
+    pose_fit_loss,
     pose_prior_loss,
     scale_band_loss,
     self_teaching_loss,
@@ -58,6 +60,10 @@ class ModelSettings:
     # The photometric term warps with the classical two-view rotation and translation direction (where the
     # batch's prior is valid) and only the PoseNet's translation length; see photometric_term.
     prior_pose_in_photometric: bool = False
+    # Its translation length: "posenet" (the PoseNet's) or "fitted" (the length that makes the current depth
+    # reproduce the prior's flow correspondences, geometry.two_view.with_fitted_length; the pose-prior term
+    # then also pulls the PoseNet's length to it).
+    prior_length: str = "posenet"
     ablation: Ablation = field(default_factory=Ablation)
 
 
@@ -171,16 +177,51 @@ class MultiFrameDepthModel(nn.Module):
         offsets = batch["offsets"][0]
         return torch.stack([poses[int(offsets[i])] for i in batch["loss_sources"][0]], 1)
 
-    def photometric_term(self, batch: dict, outputs: dict, poses: dict[int, torch.Tensor]) -> torch.Tensor:
-        """Patch (learnable or fixed) or per-pixel photometric loss, averaged over the decoder scales."""
+    def photometric_poses(
+        self, batch: dict, outputs: dict, poses: dict[int, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """``src_from_tgt`` ``B,S,4,4`` that the photometric term warps the loss sources with, and (with
+        ``prior_length="fitted"``) the fitted classical poses ``B,S,4,4`` and where they are trusted ``B,S``."""
+        predicted = self._loss_source_poses(batch, poses)
+        if not (self.settings.prior_pose_in_photometric and "pose_prior" in batch):
+            return predicted, None, None
+        if self.settings.prior_length == "posenet":
+            return (
+                _prior_with_predicted_length(predicted, batch["pose_prior"], batch["pose_prior_valid"]),
+                None,
+                None,
+            )
+        depth = outputs[("depth", self.depth_net.scales[0])]
+        fitted = torch.stack(
+            [
+                with_fitted_length(
+                    depth,
+                    batch["pose_prior"][:, j],
+                    batch["pose_prior_points"][:, j],
+                    batch["K"],
+                    batch["pose_prior_weights"][:, j],
+                )
+                for j in range(predicted.shape[1])
+            ],
+            1,
+        )
+        trusted = batch["pose_prior_valid"].bool() & (fitted[..., :3, 3].norm(dim=-1) > 0)
+        return torch.where(trusted[..., None, None], fitted, predicted), fitted, trusted
+
+    def photometric_term(
+        self,
+        batch: dict,
+        outputs: dict,
+        poses: dict[int, torch.Tensor],
+        src_from_tgt: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Patch (learnable or fixed) or per-pixel photometric loss, averaged over the decoder scales, warping
+        with ``src_from_tgt`` ``B,S,4,4`` (default: :meth:`photometric_poses`)."""
         images, K, mask = batch["images"], batch["K"], batch["mask"]
         target = images[:, 0]
         sources = images[:, batch["loss_sources"][0]]  # B,S,3,H,W
-        src_from_tgt = self._loss_source_poses(batch, poses)
-        if self.settings.prior_pose_in_photometric and "pose_prior" in batch:
-            src_from_tgt = _prior_with_predicted_length(
-                src_from_tgt, batch["pose_prior"], batch["pose_prior_valid"]
-            )
+        if src_from_tgt is None:
+            src_from_tgt = self.photometric_poses(batch, outputs, poses)[0]
         scales = self.depth_net.scales
         mode = self.settings.ablation.photometric_mode
         support = None
@@ -244,7 +285,8 @@ class MultiFrameDepthModel(nn.Module):
         if update_range and self.training:
             self.depth_net.update_depth_range(outputs["depth"], mask)
 
-        terms = {"patch": self.photometric_term(batch, outputs, poses)}
+        photometric_poses, fitted, trusted = self.photometric_poses(batch, outputs, poses)
+        terms = {"patch": self.photometric_term(batch, outputs, poses, photometric_poses)}
         if ablation.smoothness:
             target = batch["images"][:, 0]
             terms["smoothness"] = sum(
@@ -257,9 +299,12 @@ class MultiFrameDepthModel(nn.Module):
                 raise ValueError(
                     "the pose prior is on but the batch has no 'pose_prior' (TripletDataset pose_prior)"
                 )
-            terms["pose_prior"] = pose_prior_loss(
-                self._loss_source_poses(batch, poses), batch["pose_prior"], batch["pose_prior_valid"]
-            )
+            if fitted is not None:
+                terms["pose_prior"] = pose_fit_loss(self._loss_source_poses(batch, poses), fitted, trusted)
+            else:
+                terms["pose_prior"] = pose_prior_loss(
+                    self._loss_source_poses(batch, poses), batch["pose_prior"], batch["pose_prior_valid"]
+                )
         if ablation.cross_teaching:
             if teacher is None:
                 raise ValueError(

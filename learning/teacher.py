@@ -25,7 +25,7 @@ Stage-wise training (AF-SfMLearner's trainer alternates the two per batch; the t
 
 Not in AF-SfMLearner: ``pose_source="two_view"`` warps each pair that has a trustworthy classical two-view
 pose (``geometry.two_view``: rotation and direction from the essential matrix) with that pose, its length
-fitted to the current (detached) depth map by :func:`geometry.two_view.fit_translation_length`; the other
+fitted to the current (detached) depth map by :func:`geometry.two_view.with_fitted_length`; the other
 pairs use the PoseNet ("two_view") or are left out ("two_view_drop"). The PoseNet then learns that pose (the
 ``pose_fit`` term: rotation and direction chords plus the log-length gap). With the true poses the
 depth-stage loss trains this depth net to Abs Rel 0.10-0.14 on held-out synthetic frames in 300 steps, with
@@ -50,10 +50,10 @@ from torch import nn
 
 from geometry.camera import pixel_grid
 from geometry.photometric import edge_aware_smoothness, photometric_error
-from geometry.two_view import fit_translation_length
+from geometry.two_view import with_fitted_length
 from geometry.warp import pixels_to_grid, warp_image
 from learning.depth_net import Conv3x3, ConvBlock, DepthDecoder, disp_to_depth, init_disparity_bias
-from learning.losses import pose_prior_loss, scale_band_loss
+from learning.losses import pose_fit_loss, scale_band_loss
 from learning.pose_net import PoseNet
 from learning.resnet import ResNetEncoder
 
@@ -501,36 +501,10 @@ class AFTeacher(nn.Module):
             ):
                 raise ValueError(f"prior[{key!r}] must be {shape} (None = any), got {got}")
 
-    def _fitted_prior(self, depth: torch.Tensor, prior: dict, v: int, K: torch.Tensor) -> torch.Tensor:
-        """Source ``v``'s classical pose ``B,4,4`` with its length fitted to ``depth`` (detached)."""
-        pose = prior["pose_prior"][:, v].to(depth.dtype)
-        points = prior["pose_prior_points"][:, v].to(depth.dtype)
-        length = fit_translation_length(
-            depth.detach(), points[:, 0], points[:, 1], pose, K, weights=prior["pose_prior_weights"][:, v]
-        )
-        fitted = pose.clone()
-        fitted[:, :3, 3] = pose[:, :3, 3] * length[:, None]
-        return fitted
-
     @staticmethod
     def _refine(target: torch.Tensor, residual: torch.Tensor, occlusion: torch.Tensor) -> torch.Tensor:
         """Brightness-corrected target: the residual applies only where the target is unoccluded."""
         return (target + _upsample(residual, tuple(target.shape[-2:])) * occlusion).clamp(0.0, 1.0)
-
-    @staticmethod
-    def _pose_fit(predicted: list, fitted: list, trusted: list) -> torch.Tensor:
-        """Rotation and direction chords (:func:`learning.losses.pose_prior_loss`) plus ``|log l - log l_fit|``
-        of the translation lengths, over the trusted pairs."""
-        predicted, fitted, trusted = (
-            torch.stack(predicted, 1),
-            torch.stack(fitted, 1),
-            torch.stack(trusted, 1),
-        )
-        chords = pose_prior_loss(predicted, fitted, trusted)
-        lengths = predicted[..., :3, 3].norm(dim=-1).clamp(min=1e-6).log()
-        gap = (lengths - fitted[..., :3, 3].norm(dim=-1).clamp(min=1e-6).log().detach()).abs()
-        weight = trusted.to(gap.dtype)
-        return chords + (gap * weight).sum() / weight.sum().clamp(min=1.0)
 
     def _flow_stage_losses(
         self, target: torch.Tensor, sources: torch.Tensor, mask: torch.Tensor
@@ -585,7 +559,15 @@ class AFTeacher(nn.Module):
             pair_weight = torch.ones_like(occlusion)
             if use_prior:
                 predicted.append(src_from_tgt)
-                fitted.append(self._fitted_prior(outputs[("depth", self.scales[0])], prior, v, K))
+                fitted.append(
+                    with_fitted_length(
+                        outputs[("depth", self.scales[0])],
+                        prior["pose_prior"][:, v],
+                        prior["pose_prior_points"][:, v],
+                        K,
+                        prior["pose_prior_weights"][:, v],
+                    )
+                )
                 trusted.append(
                     prior["pose_prior_valid"][:, v].bool() & (fitted[-1][:, :3, 3].norm(dim=-1) > 0)
                 )
@@ -629,7 +611,9 @@ class AFTeacher(nn.Module):
             terms["scale_band"] = scale_band_loss(outputs[("depth", self.scales[0])], w.scale_band_mm, mask)
             total = total + w.scale_band * terms["scale_band"]
         if use_prior:
-            terms["pose_fit"] = self._pose_fit(predicted, fitted, trusted)
+            terms["pose_fit"] = pose_fit_loss(
+                torch.stack(predicted, 1), torch.stack(fitted, 1), torch.stack(trusted, 1)
+            )
             total = total + w.pose_fit * terms["pose_fit"]
         log = {k: float(t.detach()) for k, t in terms.items()}
         if use_prior:

@@ -97,6 +97,31 @@ def test_smoke_preset_learns(tmp_path):
     assert dist(ckpt["model"]) < 0.5 * dist(untrained.state_dict())
 
 
+@pytest.mark.slow
+def test_two_view_pose_options_train_end_to_end(tmp_path):
+    """The cpu preset's classical-pose options through the CLI: teacher warps with two-view poses (untrusted
+    pairs dropped), student warps with the fitted length; both stages log their pose terms."""
+    out = tmp_path / "run"
+    sets = [
+        "teacher.pose_source=two_view_drop",
+        "teacher.frame_step_max=2",
+        "data.frame_step_max=2",
+        "loss.pose_prior=1.0",
+        "loss.pose_prior_in_photometric=true",
+        "loss.pose_prior_length=fitted",
+    ]
+    res = _run(
+        ["--preset", "smoke", "--data", "synthetic", "--out", str(out)]
+        + [a for s in sets for a in ("--set", s)]
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    depth_rows = [r for r in rows if r["stage"] == "teacher:depth"]
+    student_rows = [r for r in rows if r["stage"].startswith("student")]
+    assert depth_rows and all(np.isfinite(r["pose_fit"]) and 0 <= r["trusted_pairs"] <= 1 for r in depth_rows)
+    assert student_rows and all(np.isfinite(r["pose_prior"]) for r in student_rows)
+
+
 def _poses(model, batch):
     return model.predict_poses(batch["images"], batch["offsets"])
 

@@ -96,6 +96,51 @@ def test_prior_pose_takes_rotation_and_direction_from_the_prior_and_length_from_
     assert predicted.grad[0, 0, :3, 3].abs().sum() > 0 and predicted.grad[0, 0, :3, :3].abs().sum() == 0
 
 
+def test_fitted_prior_length_warps_with_a_pose_the_posenet_does_not_move():
+    """prior_length="fitted": trusted pairs warp with the prior's rotation and direction and the length that the
+    current depth fits to the prior's correspondences; the PoseNet only enters through the pose-prior term."""
+    from geometry.camera import pose_from_axis_angle
+
+    torch.manual_seed(0)
+    settings = ModelSettings(
+        num_bins=8, prior_pose_in_photometric=True, prior_length="fitted", ablation=Ablation(pose_prior=True)
+    )
+    model = MultiFrameDepthModel(settings).train()
+    batch = _batch()
+    B, N = 2, 32
+    prior = pose_from_axis_angle(torch.zeros(B * 2, 3), torch.tensor([[0.0, 0, -1], [0.0, 0, 1]] * B))
+    points_a = torch.rand(B, 2, N, 2) * torch.tensor([90.0, 60.0])
+    # Correspondences of a 10 mm wall moved 1 mm along z: a 50 mm depth map fits a 5 mm step, etc.
+    K = batch["K"][0]
+    centre = K[:2, 2]
+    scale = torch.tensor([10.0 / 9.0, 10.0 / 11.0]).view(1, 2, 1, 1)  # z 10 -> 9 (ahead), 10 -> 11 (behind)
+    points_b = centre + (points_a - centre) * scale
+    batch.update(
+        pose_prior=prior.view(B, 2, 4, 4),
+        pose_prior_valid=torch.ones(B, 2, dtype=torch.bool),
+        pose_prior_points=torch.stack([points_a, points_b], 2),
+        pose_prior_weights=torch.ones(B, 2, N),
+    )
+    with torch.no_grad():
+        poses = model.predict_poses(batch["images_aug"], batch["offsets"])
+        sources, src_from_tgt, src_valid, zero_cv = model._cost_volume_inputs(
+            batch, batch["images_aug"], poses
+        )
+        outputs = model.depth_net(
+            batch["images_aug"][:, 0], sources, src_from_tgt, batch["K"], src_valid, zero_cv
+        )
+        used, fitted, trusted = model.photometric_poses(batch, outputs, poses)
+    assert bool(trusted.all())
+    depth = outputs[("depth", 0)]
+    # Each depth map is one constant here only approximately, so compare the length to its median / 10.
+    expected = depth.flatten(1).median(1).values / 10.0
+    torch.testing.assert_close(used[:, 0, 2, 3], -expected, rtol=0.2, atol=0)
+    torch.testing.assert_close(used[:, 1, 2, 3], expected, rtol=0.2, atol=0)
+    torch.testing.assert_close(used[..., :3, :3], prior.view(B, 2, 4, 4)[..., :3, :3])
+    _, log, _ = model.training_losses(batch, teacher=_Teacher())
+    assert log["pose_prior"] > 0
+
+
 def test_training_step_updates_learned_range_only_in_train_mode():
     model = MultiFrameDepthModel(ModelSettings(num_bins=8))
     r = model.depth_net.cost_volume.depth_range
