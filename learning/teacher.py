@@ -27,10 +27,11 @@ Not in AF-SfMLearner: ``pose_source="two_view"`` warps each pair that has a trus
 pose (``geometry.two_view``: rotation and direction from the essential matrix) with that pose, its length
 fitted to the current (detached) depth map by :func:`geometry.two_view.with_fitted_length`; the other
 pairs use the PoseNet ("two_view") or are left out ("two_view_drop"). The PoseNet then learns that pose (the
-``pose_fit`` term: rotation and direction chords plus the log-length gap). With the true poses the
-depth-stage loss trains this depth net to Abs Rel 0.10-0.14 on held-out synthetic frames in 300 steps, with
-its own PoseNet it peaked at 0.19 and then degraded (depth and pose co-adapt); the classical pose plus fitted
-length got 0.13.
+``pose_fit`` term: rotation and direction chords plus the log-length gap). In ``scripts/pose_oracle.py``
+(this depth net alone, 300 steps, held-out synthetic frames; mean of the last three evaluations) the dense
+loss reaches Abs Rel 0.120 with the true poses, 0.149 with the two-view rotation and direction and the true
+length, 0.140 with the fitted length; supervised by the true depth, 0.083. The full teacher with its own
+PoseNet peaked at 0.186 and then degraded to 0.207 (depth and pose co-adapt); with ``two_view_drop``, 0.134.
 Frozen sub-networks run in evaluation mode under ``torch.no_grad`` inside :meth:`AFTeacher.teacher_losses`,
 so a stage's loss sends gradient to that stage's networks only, whatever mode the caller left them in.
 """
