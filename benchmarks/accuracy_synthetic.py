@@ -20,11 +20,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hybrid.checkpoint import load_checkpoint, load_state_strict
-from hybrid.config import config_from_dict
 from hybrid.metrics import DEPTH_METRIC_KEYS, evaluate_depth, format_table
+from hybrid.reconstruct import load_model
 from hybrid.synth import render_sequence
-from hybrid.train import build_student, build_teacher
+from hybrid.train import build_student, load_teacher
 from learning.inference import StreamingDepth
 
 
@@ -56,17 +55,13 @@ def main() -> None:
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "accuracy_synthetic.json"))
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    ckpt = load_checkpoint(args.checkpoint, kind="student")
-    cfg = config_from_dict(ckpt["config"], args.checkpoint)
-    trained = build_student(cfg).eval()
-    load_state_strict(trained, ckpt["model"], args.checkpoint)
+    loaded = load_model(args.checkpoint)
+    trained, cfg = loaded.model, loaded.cfg
     torch.manual_seed(0)
     untrained = build_student(cfg).eval()
     teacher = None
     if args.teacher:
-        tckpt = load_checkpoint(args.teacher, kind="teacher")
-        teacher = build_teacher(cfg).freeze()
-        load_state_strict(teacher, tckpt["model"], args.teacher)
+        teacher = load_teacher(Path(args.teacher), cfg, torch.device("cpu"))
     size = (cfg.data.width, cfg.data.height)
     gts, scenes, preds = [], [], {"trained": [], "untrained": [], "constant": []}
     if teacher is not None:
@@ -110,7 +105,7 @@ def main() -> None:
         json.dumps(
             {
                 "checkpoint": str(args.checkpoint),
-                "step": int(ckpt.get("step", -1)),
+                "step": -1 if loaded.step is None else loaded.step,
                 "views": args.views,
                 "sequences": args.sequences,
                 "frames": args.frames,

@@ -13,15 +13,15 @@ and the teacher's depth relative to the truth's on one lumen and one surface fra
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from hybrid.checkpoint import load_checkpoint, load_state_strict
-from hybrid.config import config_from_dict
 from hybrid.metrics import evaluate_depth
+from hybrid.reconstruct import load_model
 from hybrid.synth import render_sequence
-from hybrid.train import build_student, build_teacher
+from hybrid.train import load_teacher
 
 
 def _frames(seq) -> torch.Tensor:
@@ -35,14 +35,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    ckpt = load_checkpoint(args.checkpoint, kind="student")
-    cfg = config_from_dict(ckpt["config"], args.checkpoint)
-    model = build_student(cfg).eval()
-    load_state_strict(model, ckpt["model"], args.checkpoint)
-    teacher = None
-    if args.teacher:
-        teacher = build_teacher(cfg).freeze()
-        load_state_strict(teacher, load_checkpoint(args.teacher, kind="teacher")["model"], args.teacher)
+    loaded = load_model(args.checkpoint)
+    model, cfg = loaded.model, loaded.cfg
+    teacher = load_teacher(Path(args.teacher), cfg, torch.device("cpu")) if args.teacher else None
     size = (cfg.data.width, cfg.data.height)
     rng = model.depth_net.cost_volume.depth_range
     print(f"learned plane range: {float(rng.d_min):.1f} - {float(rng.d_max):.1f} mm")

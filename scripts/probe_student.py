@@ -17,10 +17,9 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from hybrid.checkpoint import load_checkpoint, load_state_strict
-from hybrid.config import config_from_dict
 from hybrid.data.samples import TripletDataset
-from hybrid.train import build_student, load_sequences
+from hybrid.reconstruct import load_model
+from hybrid.train import load_sequences
 from learning.patchmatch import patch_photometric_loss
 
 
@@ -30,10 +29,8 @@ def main() -> None:
     p.add_argument("--step", type=int, default=3, help="frame step of the probed samples")
     args = p.parse_args()
     torch.set_num_threads(2)
-    ckpt = load_checkpoint(args.checkpoint, kind="student")
-    cfg = config_from_dict(ckpt["config"], args.checkpoint)
-    model = build_student(cfg).eval()
-    load_state_strict(model, ckpt["model"], args.checkpoint)
+    loaded = load_model(args.checkpoint)
+    model, cfg = loaded.model, loaded.cfg
     cfg.data.synth_sequences = 2
     ds = TripletDataset(
         load_sequences(["synthetic"], cfg),
