@@ -56,6 +56,8 @@ class ModelConfig:
     # teacher's (same architecture). From scratch on a CPU budget, the sparse patch loss trains a PoseNet
     # far more slowly than the teacher's dense reprojection loss does.
     pose_init: str = "random"
+    # "none" (ManyDepth) or "per_pixel": the cost standardised across the planes (learning.depth_net).
+    cost_normalisation: str = "none"
 
 
 @dataclass
@@ -309,6 +311,8 @@ def make_config(
 def _validate(cfg: TrainConfig, source: str) -> None:
     if cfg.model.bin_spacing not in ("linear", "inverse"):
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
+    if cfg.model.cost_normalisation not in ("none", "per_pixel"):
+        raise ConfigError(f"{source}: model.cost_normalisation must be 'none' or 'per_pixel'")
     if cfg.model.pose_init not in ("random", "teacher"):
         raise ConfigError(f"{source}: model.pose_init must be 'random' or 'teacher'")
     if cfg.loss.pose_prior_length not in ("posenet", "fitted"):

@@ -154,6 +154,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             correlation_window=m.correlation_window,
             cost_volume_chunk=m.cost_volume_chunk or None,
             translation_scale=m.translation_scale,
+            cost_normalisation=m.cost_normalisation,
             scale_band=tuple(cfg.loss.scale_band_mm),
             prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,
             prior_length=cfg.loss.pose_prior_length,

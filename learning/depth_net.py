@@ -184,6 +184,17 @@ def feature_intrinsics(K: torch.Tensor, stride: int = MATCHING_STRIDE) -> torch.
     return K * scale
 
 
+def normalise_cost(cost: torch.Tensor, floor: float = 0.01) -> torch.Tensor:
+    """Each pixel's matching costs ``B,D,h,w`` standardised across the D planes: ``(c - mean) / (std +
+    floor * mean)``. On cpu students the raw cost varied across the planes by 0.5-6% of its level (median),
+    next to 64 feature channels of order 1 (``scripts/probe_cost_volume.py``); standardising makes the
+    planes' differences the signal. The floor keeps flat (textureless) pixels near zero; an all-zero pixel (no
+    valid source) stays zero."""
+    mean = cost.mean(dim=1, keepdim=True)
+    std = cost.std(dim=1, keepdim=True)
+    return (cost - mean) / (std + floor * mean.abs() + 1e-6)
+
+
 class DepthNet(nn.Module):
     """ManyDepth-style multi-frame depth network (see the module docstring for the design).
 
@@ -197,6 +208,8 @@ class DepthNet(nn.Module):
             encoder has the same input shape (and the same parameters) as the full model.
         scales: decoder output scales (subset of 0..3 that includes 0).
         range_momentum: EMA momentum of the learned range (``update_depth_range``).
+        cost_normalisation: "none" (ManyDepth) or "per_pixel" (:func:`normalise_cost`: each pixel's costs
+            standardised across the planes before the reduce conv).
     """
 
     def __init__(
@@ -212,8 +225,12 @@ class DepthNet(nn.Module):
         chunk: int | None = None,
         scales: tuple[int, ...] = (0, 1, 2, 3),
         range_momentum: float = 0.99,
+        cost_normalisation: str = "none",
     ):
         super().__init__()
+        if cost_normalisation not in ("none", "per_pixel"):
+            raise ValueError(f"cost_normalisation must be 'none' or 'per_pixel', got {cost_normalisation!r}")
+        self.cost_normalisation = cost_normalisation
         if 0 not in scales:
             raise ValueError(f"scales must include 0 (the full-resolution output), got {scales}")
         if not 0 < min_depth < max_depth:
@@ -323,6 +340,8 @@ class DepthNet(nn.Module):
                 with torch.no_grad():
                     source_features = self.match_features(sources.flatten(0, 1)).unflatten(0, (B, V))
             cost = self.cost_volume(tgt_feat, source_features, src_from_tgt, feature_intrinsics(K), src_valid)
+            if self.cost_normalisation == "per_pixel":
+                cost = normalise_cost(cost)
         else:
             cost = tgt_feat.new_zeros(B, self.num_bins, *tgt_feat.shape[-2:])
         if zero_cost_volume is not None:

@@ -56,6 +56,7 @@ class ModelSettings:
     correlation_window: int = 9
     cost_volume_chunk: int | None = None  # None: sized automatically
     translation_scale: float = 100.0
+    cost_normalisation: str = "none"  # "per_pixel": learning.depth_net.normalise_cost
     scale_band: tuple[float, float] = (20.0, 80.0)  # mm: where the gauge term lets the depth scale roam
     # The photometric term warps with the classical two-view rotation and translation direction (where the
     # batch's prior is valid) and only the PoseNet's translation length; see photometric_term.
@@ -106,6 +107,7 @@ class MultiFrameDepthModel(nn.Module):
             use_cost_volume=s.ablation.cost_volume,
             chunk=s.cost_volume_chunk,
             range_momentum=s.range_momentum,
+            cost_normalisation=s.cost_normalisation,
         )
         self.pose_net = PoseNet(pretrained_path=pretrained, translation_scale=s.translation_scale)
         mode = s.ablation.photometric_mode
