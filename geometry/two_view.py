@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["TwoViewPose", "relative_pose", "fit_translation_length", "with_fitted_length"]
+__all__ = ["TwoViewPose", "relative_pose", "fit_translation_length", "with_fitted_length", "fitted_priors"]
 
 
 @dataclass(frozen=True)
@@ -200,3 +200,27 @@ def with_fitted_length(
     out = unit.clone()
     out[:, :3, 3] = direction * length[:, None]
     return out
+
+
+def fitted_priors(
+    depth: torch.Tensor,
+    priors: torch.Tensor,
+    valid: torch.Tensor,
+    points: torch.Tensor,
+    weights: torch.Tensor,
+    K: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`with_fitted_length` for the S priors of a batch, and where they can be trusted.
+
+    Args: depth ``B,1,H,W`` of the target; priors ``B,S,4,4`` (target -> source); valid ``B,S`` bool (the
+    two-view check); points ``B,S,2,N,2``; weights ``B,S,N``; K ``B,3,3``.
+    Returns: fitted ``B,S,4,4`` and trusted ``B,S`` (valid and a positive fitted length).
+    """
+    fitted = torch.stack(
+        [
+            with_fitted_length(depth, priors[:, j], points[:, j], K, weights[:, j])
+            for j in range(priors.shape[1])
+        ],
+        1,
+    )
+    return fitted, valid.bool() & (fitted[..., :3, 3].norm(dim=-1) > 0)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from geometry.two_view import with_fitted_length
+from geometry.two_view import fitted_priors
 from geometry.warp import warp_image
 from learning.appearance import AppearanceSimulator
 from learning.depth_net import DepthNet, init_disparity_bias
@@ -193,21 +193,14 @@ class MultiFrameDepthModel(nn.Module):
                 None,
                 None,
             )
-        depth = outputs[("depth", self.depth_net.scales[0])]
-        fitted = torch.stack(
-            [
-                with_fitted_length(
-                    depth,
-                    batch["pose_prior"][:, j],
-                    batch["pose_prior_points"][:, j],
-                    batch["K"],
-                    batch["pose_prior_weights"][:, j],
-                )
-                for j in range(predicted.shape[1])
-            ],
-            1,
+        fitted, trusted = fitted_priors(
+            outputs[("depth", self.depth_net.scales[0])],
+            batch["pose_prior"],
+            batch["pose_prior_valid"],
+            batch["pose_prior_points"],
+            batch["pose_prior_weights"],
+            batch["K"],
         )
-        trusted = batch["pose_prior_valid"].bool() & (fitted[..., :3, 3].norm(dim=-1) > 0)
         return torch.where(trusted[..., None, None], fitted, predicted), fitted, trusted
 
     def photometric_term(

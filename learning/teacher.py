@@ -25,7 +25,7 @@ Stage-wise training (AF-SfMLearner's trainer alternates the two per batch; the t
 
 Not in AF-SfMLearner: ``pose_source="two_view"`` warps each pair that has a trustworthy classical two-view
 pose (``geometry.two_view``: rotation and direction from the essential matrix) with that pose, its length
-fitted to the current (detached) depth map by :func:`geometry.two_view.with_fitted_length`; the other
+fitted to the current (detached) depth map by :func:`geometry.two_view.fitted_priors`; the other
 pairs use the PoseNet ("two_view") or are left out ("two_view_drop"). The PoseNet then learns that pose (the
 ``pose_fit`` term: rotation and direction chords plus the log-length gap). In ``scripts/pose_oracle.py``
 (this depth net alone, 300 steps, held-out synthetic frames; mean of the last three evaluations) the dense
@@ -51,7 +51,7 @@ from torch import nn
 
 from geometry.camera import pixel_grid
 from geometry.photometric import edge_aware_smoothness, photometric_error
-from geometry.two_view import with_fitted_length
+from geometry.two_view import fitted_priors
 from geometry.warp import pixels_to_grid, warp_image
 from learning.depth_net import Conv3x3, ConvBlock, DepthDecoder, disp_to_depth, init_disparity_bias
 from learning.losses import pose_fit_loss, scale_band_loss
@@ -550,7 +550,10 @@ class AFTeacher(nn.Module):
             k: target.new_zeros(()) for k in ("reprojection", "transform_constraint", "transform_smoothness")
         }
         use_prior = self.pose_source != "posenet"
-        predicted, fitted, trusted = [], [], []
+        predicted = []
+        if use_prior:  # the same depth map fixes every source's length, so fit them all at once
+            keys = ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
+            fitted, trusted = fitted_priors(outputs[("depth", self.scales[0])], *(prior[k] for k in keys), K)
         for v in range(V):
             source = sources[:, v]
             with _frozen(self.flow_net):
@@ -560,21 +563,9 @@ class AFTeacher(nn.Module):
             pair_weight = torch.ones_like(occlusion)
             if use_prior:
                 predicted.append(src_from_tgt)
-                fitted.append(
-                    with_fitted_length(
-                        outputs[("depth", self.scales[0])],
-                        prior["pose_prior"][:, v],
-                        prior["pose_prior_points"][:, v],
-                        K,
-                        prior["pose_prior_weights"][:, v],
-                    )
-                )
-                trusted.append(
-                    prior["pose_prior_valid"][:, v].bool() & (fitted[-1][:, :3, 3].norm(dim=-1) > 0)
-                )
-                src_from_tgt = torch.where(trusted[-1][:, None, None], fitted[-1], src_from_tgt)
+                src_from_tgt = torch.where(trusted[:, v, None, None], fitted[:, v], src_from_tgt)
                 if self.pose_source == "two_view_drop":
-                    pair_weight = trusted[-1].to(occlusion.dtype).view(-1, 1, 1, 1).expand_as(occlusion)
+                    pair_weight = trusted[:, v].to(occlusion.dtype).view(-1, 1, 1, 1).expand_as(occlusion)
             residuals = self.appearance_net(registered, target)
             for s in self.scales:
                 warped, _ = warp_image(source, outputs[("depth", s)], src_from_tgt, K)
@@ -612,12 +603,10 @@ class AFTeacher(nn.Module):
             terms["scale_band"] = scale_band_loss(outputs[("depth", self.scales[0])], w.scale_band_mm, mask)
             total = total + w.scale_band * terms["scale_band"]
         if use_prior:
-            terms["pose_fit"] = pose_fit_loss(
-                torch.stack(predicted, 1), torch.stack(fitted, 1), torch.stack(trusted, 1)
-            )
+            terms["pose_fit"] = pose_fit_loss(torch.stack(predicted, 1), fitted, trusted)
             total = total + w.pose_fit * terms["pose_fit"]
         log = {k: float(t.detach()) for k, t in terms.items()}
         if use_prior:
-            log["trusted_pairs"] = float(torch.stack(trusted).float().mean())
+            log["trusted_pairs"] = float(trusted.float().mean())
         log["total"] = float(total.detach())
         return total, log

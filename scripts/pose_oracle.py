@@ -6,7 +6,7 @@ on the cpu preset's synthetic training sequences, under one of these signals, an
 - ``two_view_gt_length``: the same with the classical two-view rotation and direction
   (``geometry.two_view.relative_pose``) and the true translation length;
 - ``two_view_fitted``: the two-view rotation and direction, length fitted to the network's own depth
-  (``geometry.two_view.with_fitted_length``), untrusted pairs left out (the teacher's
+  (``geometry.two_view.fitted_priors``), untrusted pairs left out (the teacher's
   ``pose_source=two_view_drop`` without the appearance and flow networks).
 
 The self-supervised modes add edge-aware smoothness (1e-3) and the scale band (0.1, 20-80 mm).
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from geometry.two_view import relative_pose, with_fitted_length
+from geometry.two_view import fitted_priors, relative_pose
 from geometry.warp import warp_image
 from hybrid.config import make_config
 from hybrid.metrics import evaluate_depth
@@ -121,14 +121,7 @@ def run(mode: str, steps: int, batch: int, max_step: int, seed: int = 0) -> list
             ok = torch.tensor(trusted)
             if mode == "two_view_fitted":
                 pts_t, w_t = torch.from_numpy(np.stack(points)), torch.from_numpy(np.stack(weights))
-                poses_t = torch.stack(
-                    [
-                        with_fitted_length(outputs[("depth", 0)], poses_t[:, v], pts_t[:, v], K, w_t[:, v])
-                        for v in range(2)
-                    ],
-                    1,
-                )
-                ok = ok & (poses_t[..., :3, 3].norm(dim=-1) > 0)
+                poses_t, ok = fitted_priors(outputs[("depth", 0)], poses_t, ok, pts_t, w_t, K)
             loss = 0.0
             for s in net.scales:
                 depth = outputs[("depth", s)]

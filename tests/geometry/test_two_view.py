@@ -10,7 +10,7 @@ import torch
 
 from geometry.camera import pixel_grid
 from geometry.trajectory import rotation_angle
-from geometry.two_view import fit_translation_length, relative_pose
+from geometry.two_view import fit_translation_length, fitted_priors, relative_pose
 from hybrid.synth import render_sequence
 
 
@@ -128,6 +128,24 @@ def test_translation_length_is_recovered_exactly_and_scales_with_depth(batch):
         rtol=1e-6,
         atol=1e-9,
     )
+
+
+def test_fitted_priors_trust_only_valid_pairs_with_a_positive_length():
+    H, W = 24, 32
+    K = torch.tensor([[[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]]], dtype=torch.float64)
+    depth = torch.full((1, 1, H, W), 20.0, dtype=torch.float64)
+    true = torch.eye(4, dtype=torch.float64)[None].clone()
+    true[0, 2, 3] = -2.0  # the source is 2 units ahead: points come closer
+    points_a = pixel_grid(H, W, dtype=torch.float64).reshape(1, -1, 2)[:, ::5]
+    points_b = _project(depth, true, K, points_a)
+    points = torch.stack([points_a, points_b], 1)[:, None].expand(1, 3, 2, -1, 2)
+    priors = torch.eye(4, dtype=torch.float64).repeat(1, 3, 1, 1)
+    priors[0, :2, 2, 3] = -1.0  # right direction (length to fit)
+    priors[0, 2, 2, 3] = 1.0  # opposite direction: the fit clamps to 0
+    valid = torch.tensor([[True, False, True]])
+    fitted, trusted = fitted_priors(depth, priors, valid, points, torch.ones(1, 3, points.shape[-2]), K)
+    torch.testing.assert_close(fitted[0, 0], true[0])
+    assert trusted.tolist() == [[True, False, False]]
 
 
 def test_translation_length_of_rendered_pairs_with_the_true_depth():
