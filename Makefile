@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 JOBS   ?= 2
 DEMO_OUT ?= demo_out
 
-.PHONY: install demo test lint format bench clean
+.PHONY: install demo test test-fast lint format bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,16 +21,20 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m hybrid.demo --out $(DEMO_OUT) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
-## make test: the whole test suite (notebooks included)
+## make test: the whole test suite (notebooks included); CI runs exactly this
 test: $(STAMP)
 	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) -q --durations=15
 
+## make test-fast: the suite without the tests marked slow (for development; CI runs `make test`)
+test-fast: $(STAMP)
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) -q -m "not slow"
+
 lint: $(STAMP)
-	$(BIN)/ruff check geometry learning hybrid tests benchmarks scripts
-	$(BIN)/ruff format --check geometry learning hybrid tests benchmarks scripts
+	$(BIN)/ruff check geometry learning hybrid tests benchmarks experiments
+	$(BIN)/ruff format --check geometry learning hybrid tests benchmarks experiments
 
 format: $(STAMP)
-	$(BIN)/ruff format geometry learning hybrid tests benchmarks scripts
+	$(BIN)/ruff format geometry learning hybrid tests benchmarks experiments
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done

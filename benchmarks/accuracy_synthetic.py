@@ -1,9 +1,10 @@
 """Depth accuracy on held-out synthetic sequences: a trained checkpoint vs an untrained network vs constant depth.
 
 Held-out sequences are rendered with seeds the training never used (training uses seeds cfg.seed + i for
-i < data.synth_sequences; these start at 1000), one lumen and one surface family each by default, at the
-checkpoint's input size. Depth is predicted in streaming mode with V source frames; metrics use per-frame
-median scaling, the mask 1e-3 < gt < 150 mm and the clamp (DESIGN.md's protocol), with 95% CIs over frames.
+i < data.synth_sequences; these are ``geometry.synthetic.HELD_OUT_SEEDS``), lumen and surface families
+alternating, at the checkpoint's input size. Depth is predicted in streaming mode with V source frames;
+metrics use per-frame median scaling, the mask 1e-3 < gt < 150 mm and the clamp (DESIGN.md's protocol), with
+95% CIs over frames.
 The constant-depth baseline predicts one value everywhere (after median scaling: the frame's median depth).
 
     python benchmarks/accuracy_synthetic.py CKPT [--sequences 4] [--frames 20] [--views 2]
@@ -20,9 +21,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
 from hybrid.metrics import DEPTH_METRIC_KEYS, evaluate_depth, format_table
 from hybrid.reconstruct import load_model
-from hybrid.synth import render_sequence
 from hybrid.train import build_student, load_teacher
 from learning.inference import StreamingDepth
 
@@ -47,13 +48,20 @@ def main() -> None:
     p.add_argument(
         "--seed-start",
         type=int,
-        default=1000,
-        help="first sequence seed (default 1000: held out; 0 with --frames 60 scores the cpu preset's training "
+        help="first of --sequences consecutive seeds (default: the held-out seeds "
+        f"{HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}; 0 with --frames 60 scores the cpu preset's training "
         "sequences, to measure the generalisation gap)",
     )
     p.add_argument("--teacher", help="also score this single-frame teacher checkpoint (teacher_last.pt)")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "accuracy_synthetic.json"))
     args = p.parse_args()
+    if args.seed_start is None and args.sequences > len(HELD_OUT_SEEDS):
+        p.error(f"there are {len(HELD_OUT_SEEDS)} held-out seeds; for more sequences pass --seed-start")
+    seeds = (
+        list(HELD_OUT_SEEDS[: args.sequences])
+        if args.seed_start is None
+        else list(range(args.seed_start, args.seed_start + args.sequences))
+    )
     torch.set_num_threads(args.threads)
     loaded = load_model(args.checkpoint)
     trained, cfg = loaded.model, loaded.cfg
@@ -66,9 +74,9 @@ def main() -> None:
     gts, scenes, preds = [], [], {"trained": [], "untrained": [], "constant": []}
     if teacher is not None:
         preds["teacher (single frame)"] = []
-    for i in tqdm(range(args.sequences), desc="held-out sequences"):
-        scene = ("lumen", "surface")[i % 2]
-        seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=args.seed_start + i)
+    for i, seed in enumerate(tqdm(seeds, desc="held-out sequences")):
+        scene = held_out_scene(i)
+        seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=seed)
         gts += list(seq.depths)
         scenes += [scene] * len(seq.depths)
         with torch.no_grad():
@@ -109,7 +117,8 @@ def main() -> None:
                 "views": args.views,
                 "sequences": args.sequences,
                 "frames": args.frames,
-                "seed_start": args.seed_start,
+                "seed_start": seeds[0],
+                "seeds": seeds,
                 "size": list(size),
                 "results": plain(results),
                 "by_scene": plain(by_scene),

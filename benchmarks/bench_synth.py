@@ -1,11 +1,11 @@
 """Synthetic endoscopy generator speed: frames per second at 320x256 for each scene family.
 
-For each scene (lumen, surface) and seed, ``hybrid.synth.iter_frames`` builds the scene, trajectory and
+For each scene (lumen, surface) and seed, ``geometry.synthetic.iter_frames`` builds the scene, trajectory and
 appearance once (the "setup": procedural texture and geometry tables), then renders frames one by one; every
-frame is traced, shaded and developed exactly as ``python -m hybrid.synth`` does (only the PNG writing is
-left out). Reported per scene: the median per-frame wall time and this process's CPU time over all rendered
-frames of all seeds, the frames per second they give, the median setup time, and the end-to-end rate of a
-30-frame sequence (setup included). On a shared machine the CPU time is the steadier number.
+frame is traced, shaded and developed exactly as ``python -m hybrid.synth`` does (only the PNG writing is left
+out). Reported per scene: the median per-frame wall time and this process's CPU time over all rendered frames
+of all seeds, the frames per second they give, the median setup time, and the end-to-end rate of a 30-frame
+sequence (setup included). On a shared machine the CPU time is the steadier number.
 
 The threads are whatever the environment sets (OMP_NUM_THREADS and friends untouched); the JSON records them.
 
@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hybrid.synth import SCENES, iter_frames
+from geometry.synthetic import SCENES, iter_frames
 
 RESULTS = Path(__file__).resolve().parent / "results" / "synth.json"
 TARGET_FPS = 5.0

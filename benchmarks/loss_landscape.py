@@ -1,14 +1,14 @@
 """How clearly the photometric losses, given ground-truth poses, prefer ground-truth depth over wrong depth.
 
-For synthetic sequences (seeds 1000+, both families) and each frame step k, every target t is compared with
-its sources t-k and t+k under ground-truth poses, and the loss of GT depth is set against: constant depth
-(the frame's median), a blurred GT (15x15 box), half and one-and-a-half contrast (median * (gt/median)^0.5 and
-^1.5) and a wrong scale (x0.7, x1.4); and, with GT depth, wrong poses: no translation, identity, half and
-double translation. Losses: the patch loss with the fixed 3x3 stride-2 pattern on DSO keypoints,
-min over sources, in both readings ("centre": the paper's, as trained; "support": P2Net's), and the per-pixel
-SSIM+L1 loss with Monodepth2's auto-mask. The margin
-``loss(variant) - loss(gt)`` is the depth signal a network can learn from; this is the measurement behind
-the cpu preset's ``data.frame_step_max``.
+For the held-out synthetic sequences (``geometry.synthetic.HELD_OUT_SEEDS``, both families) and each frame
+step k, every target t is compared with its sources t-k and t+k under ground-truth poses, and the loss of GT
+depth is set against: constant depth (the frame's median), a blurred GT (15x15 box), half and one-and-a-half
+contrast (median * (gt/median)^0.5 and ^1.5) and a wrong scale (x0.7, x1.4); and, with GT depth, wrong poses:
+no translation, identity, half and double translation. Losses: the patch loss with the fixed 3x3 stride-2
+pattern on DSO keypoints, min over sources, in both readings ("centre": the paper's, as trained; "support":
+P2Net's), and the per-pixel SSIM+L1 loss with Monodepth2's auto-mask. The margin ``loss(variant) - loss(gt)``
+is the depth signal a network can learn from; this is the measurement behind the cpu preset's
+``data.frame_step_max``.
 
     python benchmarks/loss_landscape.py [--steps 1 3] [--size 128 96] [--frames 20]
         [--out benchmarks/results/loss_landscape.json]
@@ -26,12 +26,12 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from geometry.keypoints import select_keypoints
+from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
 from geometry.warp import warp_image
-from hybrid.synth import render_sequence
 from learning.losses import min_reprojection_loss
 from learning.patchmatch import patch_photometric_loss, support_pixels
 
-SEQUENCES = (("lumen", 1000), ("surface", 1001), ("lumen", 1002), ("surface", 1003))
+SEQUENCES = tuple((held_out_scene(i), seed) for i, seed in enumerate(HELD_OUT_SEEDS))
 
 
 def variants(gt: torch.Tensor) -> dict[str, torch.Tensor]:

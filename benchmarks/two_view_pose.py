@@ -1,10 +1,10 @@
 """Relative-pose accuracy on held-out synthetic sequences: classical two-view (DIS flow + essential matrix)
 and, optionally, a trained checkpoint's PoseNet.
 
-For frame pairs (a, a+k) of seeds 1000-1003 (both scene families) with at least 0.5 mm of motion, prints the
-mean rotation error (degrees), the median angle between the estimated and true translation directions, and
-for the PoseNet the correlation of its translation length with the true one (per-frame scale is free, so
-this only shows whether it tracks speed at all).
+For frame pairs (a, a+k) of the held-out seeds (``geometry.synthetic.HELD_OUT_SEEDS``, both scene
+families) with at least 0.5 mm of motion, prints the mean rotation error (degrees), the median angle between
+the estimated and true translation directions, and for the PoseNet the correlation of its translation length
+with the true one (per-frame scale is free, so this only shows whether it tracks speed at all).
 
     python benchmarks/two_view_pose.py [--steps 1 3] [--checkpoint CKPT] [--out ...json]
 """
@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
 from geometry.trajectory import rotation_angle
 from geometry.two_view import relative_pose
-from hybrid.synth import render_sequence
 
-SEQUENCES = (("lumen", 1000), ("surface", 1001), ("lumen", 1002), ("surface", 1003))
+SEQUENCES = tuple((held_out_scene(i), seed) for i, seed in enumerate(HELD_OUT_SEEDS))
 
 
 def errors(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:

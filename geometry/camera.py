@@ -10,14 +10,20 @@ from __future__ import annotations
 
 import os
 
+import cv2
 import kornia
 import numpy as np
 import torch
 
+from geometry.files import write_text_atomic
+
 __all__ = [
+    "check_intrinsics",
+    "check_poses",
     "scale_intrinsics",
     "resize_intrinsics",
     "crop_intrinsics",
+    "resize_depth",
     "pixel_grid",
     "backproject",
     "project",
@@ -35,12 +41,14 @@ __all__ = [
 ]
 
 
-def _check_k(K: torch.Tensor) -> None:
+def check_intrinsics(K: torch.Tensor) -> None:
+    """Raise ValueError unless ``K`` is a ``B,3,3`` batch of intrinsics."""
     if K.ndim != 3 or K.shape[-2:] != (3, 3):
         raise ValueError(f"K must be B,3,3, got {tuple(K.shape)}")
 
 
-def _check_pose(T: torch.Tensor) -> None:
+def check_poses(T: torch.Tensor) -> None:
+    """Raise ValueError unless ``T`` is a ``B,4,4`` batch of poses."""
     if T.ndim != 3 or T.shape[-2:] != (4, 4):
         raise ValueError(f"pose must be B,4,4, got {tuple(T.shape)}")
 
@@ -79,6 +87,20 @@ def crop_intrinsics(K, x0: float, y0: float):
 # ----------------------------------------------------------------------------------------------------------
 # Projection
 # ----------------------------------------------------------------------------------------------------------
+def resize_depth(depth: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """Resize a depth map ``H,W`` to ``size_hw`` as Monodepth2 does: the inverse depth bilinearly, then
+    inverted (resizing depth directly would blur foreground edges toward the background differently).
+    The pixel-centre convention is the one :func:`resize_intrinsics` follows, so a pixel keeps its ray."""
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be H,W, got {depth.shape}")
+    if depth.shape == tuple(size_hw):
+        return depth
+    disp = 1.0 / np.maximum(depth, 1e-12)
+    disp = cv2.resize(disp, (int(size_hw[1]), int(size_hw[0])), interpolation=cv2.INTER_LINEAR)
+    return 1.0 / disp
+
+
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """Pixel coordinates ``H,W,2`` (x, y) of pixel centres."""
     return kornia.geometry.create_meshgrid(
@@ -90,7 +112,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Back-project a depth map ``B,1,H,W`` with K ``B,3,3`` to camera points ``B,3,H,W`` (z = depth)."""
     if depth.ndim != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be B,1,H,W, got {tuple(depth.shape)}")
-    _check_k(K)
+    check_intrinsics(K)
     return kornia.geometry.depth.depth_to_3d_v2(depth[:, 0], K.to(depth.dtype)).permute(0, 3, 1, 2)
 
 
@@ -99,7 +121,7 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[t
 
     Points at or behind the camera are divided by ``eps`` instead of z, so callers must use z to mask them.
     """
-    _check_k(K)
+    check_intrinsics(K)
     if points.ndim != 3 or points.shape[1] != 3:
         raise ValueError(f"points must be B,3,N, got {tuple(points.shape)}")
     cam = K.to(points.dtype) @ points
@@ -110,7 +132,7 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[t
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply ``B,4,4`` transforms to points ``B,3,N``."""
-    _check_pose(T)
+    check_poses(T)
     return T[:, :3, :3] @ points + T[:, :3, 3:]
 
 
@@ -217,12 +239,10 @@ def write_tum(path: str | os.PathLike, world_from_camera: np.ndarray, stamps=Non
     T = np.asarray(world_from_camera, dtype=np.float64).reshape(-1, 4, 4)
     stamps = np.arange(len(T), dtype=np.float64) if stamps is None else np.asarray(stamps, dtype=np.float64)
     q = matrix_to_quaternion(T[:, :3, :3]) if len(T) else np.zeros((0, 4))
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        f.write("# timestamp tx ty tz qx qy qz qw (world_from_camera)\n")
-        for s, Ti, qi in zip(stamps, T, q):
-            t = Ti[:3, 3]
-            f.write(
-                f"{s:.6f} {t[0]:.17g} {t[1]:.17g} {t[2]:.17g} {qi[0]:.17g} {qi[1]:.17g} {qi[2]:.17g} {qi[3]:.17g}\n"
-            )
-    os.replace(tmp, path)
+    lines = ["# timestamp tx ty tz qx qy qz qw (world_from_camera)"]
+    for s, Ti, qi in zip(stamps, T, q):
+        t = Ti[:3, 3]
+        lines.append(
+            f"{s:.6f} {t[0]:.17g} {t[1]:.17g} {t[2]:.17g} {qi[0]:.17g} {qi[1]:.17g} {qi[2]:.17g} {qi[3]:.17g}"
+        )
+    write_text_atomic(path, "\n".join(lines) + "\n")

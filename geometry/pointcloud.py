@@ -11,15 +11,19 @@ vertex element; other elements (faces, the sinus sequence's "camera") are parsed
 from __future__ import annotations
 
 import logging
+import math
 import os
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from geometry.files import write_bytes_atomic
+
 __all__ = [
     "backproject_depth",
     "fuse_depth_maps",
+    "cloud_settings",
     "voxel_downsample",
     "write_ply",
     "read_ply",
@@ -84,56 +88,94 @@ def backproject_depth(
     return points, colours
 
 
+def _frame_reader(frames, n: int, name: str):
+    """``frames`` (an ``N,...`` array, or a callable ``i -> frame``) as a callable, or None."""
+    if frames is None or callable(frames):
+        return frames
+    arr = np.asarray(frames)
+    if len(arr) != n:
+        raise ValueError(f"{name} must hold {n} frames, got {len(arr)}")
+    return arr.__getitem__
+
+
 def fuse_depth_maps(
-    depths: np.ndarray,
+    depths,
     K: np.ndarray,
     world_from_camera: np.ndarray,
-    images: np.ndarray | None = None,
+    images=None,
     masks: np.ndarray | None = None,
     stride: int = 1,
     voxel_size: float | None = None,
     min_depth: float = 0.0,
     max_depth: float = np.inf,
+    depth_scale: float = 1.0,
+    max_points: int = 2_000_000,
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Fuse depth maps ``N,H,W`` into one world-frame cloud (concatenation, then optional voxel averaging).
+    """Fuse per-frame depth maps into one world-frame cloud (concatenation, then optional voxel averaging),
+    one frame in memory at a time.
 
-    K: ``3,3`` or ``N,3,3``; world_from_camera ``N,4,4``; images ``N,H,W,3``; masks ``N,H,W``. Frames
-    whose pose holds a NaN are skipped. Returns ``(points M,3, colours M,3 uint8 or None)``.
+    depths / images: ``N,H,W`` / ``N,H,W,3`` arrays, or callables ``i -> H,W`` / ``i -> H,W,3`` (frames are
+    read once each, so a long sequence need not fit in memory); depths are multiplied by ``depth_scale``.
+    K: ``3,3`` or ``N,3,3``; world_from_camera ``N,4,4`` (frames whose pose holds a NaN are skipped); masks:
+    ``H,W`` for every frame, ``N,H,W``, or None. With ``voxel_size``, points are merged into voxels whenever
+    more than ``max_points`` have gathered, which bounds the memory on long sequences.
+    Returns ``(points M,3, colours M,3 uint8 or None)``.
     """
-    depths = np.asarray(depths)
-    if depths.ndim != 3:
-        raise ValueError(f"depths must be N,H,W, got {depths.shape}")
-    n = len(depths)
     poses = np.asarray(world_from_camera, dtype=np.float64)
-    if poses.shape != (n, 4, 4):
-        raise ValueError(f"world_from_camera must be {(n, 4, 4)}, got {poses.shape}")
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"world_from_camera must be N,4,4, got {poses.shape}")
+    n = len(poses)
+    depth_of = _frame_reader(depths, n, "depths")
+    image_of = _frame_reader(images, n, "images")
     Ks = np.asarray(K, dtype=np.float64)
     Ks = np.broadcast_to(Ks, (n, 3, 3)) if Ks.shape == (3, 3) else Ks
     if Ks.shape != (n, 3, 3):
         raise ValueError(f"K must be 3,3 or {(n, 3, 3)}, got {np.shape(K)}")
-    all_points, all_colours = [], []
+    mask_of = None
+    if masks is not None:
+        masks = np.asarray(masks)
+        mask_of = (lambda i: masks) if masks.ndim == 2 else _frame_reader(masks, n, "masks")
+    points: list[np.ndarray] = []
+    colours: list[np.ndarray] = []
+    count = 0
     for i in range(n):
         if not np.isfinite(poses[i]).all():
             continue
+        depth = depth_of(i)
         p, c = backproject_depth(
-            depths[i],
+            depth * depth_scale if depth_scale != 1.0 else depth,
             Ks[i],
             poses[i],
-            None if images is None else images[i],
-            None if masks is None else masks[i],
+            None if image_of is None else image_of(i),
+            None if mask_of is None else mask_of(i),
             stride,
             min_depth,
             max_depth,
         )
-        all_points.append(p)
-        all_colours.append(c)
-    if not all_points:
-        raise ValueError("no frame has a finite pose")
-    points = np.concatenate(all_points)
-    colours = None if images is None else np.concatenate(all_colours)
+        points.append(p)
+        if c is not None:
+            colours.append(c)
+        count += len(p)
+        if voxel_size is not None and count > max_points:
+            merged = voxel_downsample(
+                np.concatenate(points), np.concatenate(colours) if colours else None, voxel_size
+            )
+            points, colours = [merged[0]], [merged[1]] if merged[1] is not None else []
+            count = len(merged[0])
+    if not points:
+        raise ValueError("no frame has a finite pose: cannot fuse a point cloud")
+    all_points = np.concatenate(points)
+    all_colours = np.concatenate(colours) if colours else None
     if voxel_size is not None:
-        points, colours = voxel_downsample(points, colours, voxel_size)
-    return points, colours
+        return voxel_downsample(all_points, all_colours, voxel_size)
+    return all_points, all_colours
+
+
+def cloud_settings(full_hw: tuple[int, int], median_depth: float, points_per_frame: int = 20000) -> dict:
+    """Pixel stride (about ``points_per_frame`` points a frame) and voxel size (0.5% of the median depth)."""
+    stride = max(1, math.ceil(math.sqrt(full_hw[0] * full_hw[1] / points_per_frame)))
+    voxel = max(0.005 * float(median_depth), 1e-9)
+    return {"stride": int(stride), "voxel_size": voxel}
 
 
 def voxel_downsample(
@@ -197,11 +239,7 @@ def write_ply(path: str | os.PathLike, points: np.ndarray, colours: np.ndarray |
     if colours is not None:
         header += [f"property uchar {n}" for n in ("red", "green", "blue")]
     header.append("end_header")
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(data.tobytes())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, ("\n".join(header) + "\n").encode("ascii") + data.tobytes())
     return path
 
 

@@ -96,7 +96,7 @@ class SfmResult:
     def observation_depths(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Pixel positions ``M,2`` (pixel centres at integers) and camera-z depths ``M`` of frame i's points.
 
-        Depths are in COLMAP's scale; for ``hybrid.metrics.sparse_depth_agreement``.
+        Depths are in COLMAP's scale; for ``hybrid.evaluation.depth.sparse_depth_agreement``.
         """
         xy, idx = self.observations[i]
         if len(idx) == 0:

@@ -23,7 +23,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["TwoViewPose", "relative_pose", "fit_translation_length", "with_fitted_length", "fitted_priors"]
+__all__ = [
+    "TwoViewPose",
+    "relative_pose",
+    "prior_tensors",
+    "fit_translation_length",
+    "with_fitted_length",
+    "fitted_priors",
+]
 
 
 @dataclass(frozen=True)
@@ -115,6 +122,20 @@ def relative_pose(
     return TwoViewPose(
         out, ok, median_flow, ratio, p_a[keep].astype(np.float32), p_b[keep].astype(np.float32)
     )
+
+
+def prior_tensors(
+    est: TwoViewPose, max_points: int, trusted: bool = True
+) -> tuple[torch.Tensor, bool, torch.Tensor, torch.Tensor]:
+    """A two-view pose as the batch's prior entries (``learning.batch``): ``b_from_a`` ``4,4`` float32, whether
+    it is trusted (``est.ok`` and ``trusted``), its correspondences ``2,max_points,2`` (a's pixels, b's
+    pixels; zero padding) and their weights ``max_points`` (1 = a correspondence, 0 = padding)."""
+    n = min(len(est.points_a), max_points)
+    points = torch.zeros(2, max_points, 2)
+    points[0, :n] = torch.from_numpy(np.asarray(est.points_a[:n], np.float32))
+    points[1, :n] = torch.from_numpy(np.asarray(est.points_b[:n], np.float32))
+    weights = (torch.arange(max_points) < n).float()
+    return torch.from_numpy(est.b_from_a).float(), bool(est.ok and trusted), points, weights
 
 
 def fit_translation_length(

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from geometry.camera import _check_k, _check_pose, pixel_grid
+from geometry.camera import check_intrinsics, check_poses, pixel_grid
 
 __all__ = ["pixels_to_grid", "project_to_source", "warp_image", "plane_sweep_grid", "plane_sweep_warp"]
 
@@ -39,8 +39,8 @@ def project_to_source(
     """
     if tgt_depth.ndim != 4 or tgt_depth.shape[1] != 1:
         raise ValueError(f"tgt_depth must be B,1,H,W, got {tuple(tgt_depth.shape)}")
-    _check_k(K)
-    _check_pose(src_from_tgt)
+    check_intrinsics(K)
+    check_poses(src_from_tgt)
     B, _, H, W = tgt_depth.shape
     K = K.to(tgt_depth.dtype)
     K_src = K if K_src is None else K_src.to(tgt_depth.dtype)
@@ -91,8 +91,8 @@ def plane_sweep_grid(
     Args: depth_planes ``D`` or ``B,D``; src_from_tgt ``B,4,4``; K ``B,3,3`` at (height, width).
     Returns: grid ``B,D,H,W,2`` in grid_sample coordinates and validity ``B,D,H,W`` (bool).
     """
-    _check_k(K)
-    _check_pose(src_from_tgt)
+    check_intrinsics(K)
+    check_poses(src_from_tgt)
     B = src_from_tgt.shape[0]
     dtype = src_from_tgt.dtype if src_from_tgt.is_floating_point() else torch.float32
     planes = depth_planes.to(dtype)

@@ -8,13 +8,19 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "prune_checkpoints"]
+from geometry.files import atomic_path
+from hybrid.errors import CheckpointError
+
+__all__ = [
+    "FORMAT_VERSION",
+    "CheckpointError",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_state_strict",
+    "prune_checkpoints",
+]
 
 FORMAT_VERSION = 1
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, unreadable, of another format version or of another model."""
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
@@ -22,9 +28,8 @@ def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
     rename, so a crash never leaves a truncated checkpoint under the final name."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save({"format_version": FORMAT_VERSION, **payload}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save({"format_version": FORMAT_VERSION, **payload}, tmp)
     return path
 
 

@@ -15,16 +15,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hybrid.errors import ConfigError
+from learning import defaults
+from learning.losses import TERM_NAMES, LossWeights
+from learning.model import PATCH_MODES
+from learning.teacher import POSE_SOURCES, TeacherLossWeights
+
 __all__ = [
     "ModelConfig",
     "LossConfig",
-    "AblationConfig",
     "DataConfig",
     "OptimConfig",
     "TeacherConfig",
     "TrainConfig",
     "ConfigError",
     "PRESETS",
+    "ABLATIONS",
+    "TEACHER_WEIGHTS",
     "make_config",
     "apply_overrides",
     "config_to_dict",
@@ -33,62 +40,47 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
-    """A config file or override that does not fit the config schema."""
-
-
 @dataclass
 class ModelConfig:
-    num_bins: int = 96  # cost-volume depth planes
-    bin_spacing: str = "linear"  # "linear" or "inverse"
-    d_min_init: float = 10.0  # mm: start of the learned cost-volume range (dataset's plausible range)
-    d_max_init: float = 150.0
-    min_depth: float = 0.5  # mm: fixed disparity -> depth conversion range of the decoder output
-    max_depth: float = 300.0
-    range_momentum: float = 0.99  # EMA of the learned range
+    """The student's architecture (``learning.model.ModelSettings``; defaults from ``learning.defaults``)."""
+
+    num_bins: int = defaults.NUM_BINS  # cost-volume depth planes
+    bin_spacing: str = defaults.BIN_SPACING  # "linear" or "inverse"
+    d_min_init: float = defaults.D_MIN_INIT  # mm: start of the learned cost-volume range
+    d_max_init: float = defaults.D_MAX_INIT
+    min_depth: float = defaults.MIN_DEPTH  # mm: fixed disparity -> depth conversion range of the decoders
+    max_depth: float = defaults.MAX_DEPTH
+    range_momentum: float = defaults.RANGE_MOMENTUM  # EMA of the learned range
     pretrained_path: str = ""  # local torchvision ResNet-18 .pth ("" = random init; the paper used ImageNet)
+    cost_volume: bool = True  # paper Table 3 "CV"
+    patch: str = "learnable"  # photometric term: "learnable" (LPM), "fixed" (PM, 3x3 stride 2), "pixel"
     num_keypoints: int = 1024  # DSO keypoints per image for the patch loss
-    patch_stride: int = 2  # fixed 3x3 pattern stride
-    correlation_window: int = 9  # self-correlation window of the offset generator
+    patch_stride: int = defaults.PATCH_STRIDE  # fixed 3x3 pattern stride
+    correlation_window: int = defaults.CORRELATION_WINDOW  # self-correlation window of the offset generator
     cost_volume_chunk: int = 0  # depth planes per cost-volume step; 0 = sized automatically to stay in cache
-    translation_scale: float = 100.0  # PoseNet: mm per unit of its (0.01-scaled) raw translation output
+    translation_scale: float = defaults.TRANSLATION_SCALE  # PoseNet: mm per unit of its raw translation
     # "random" (or ImageNet via pretrained_path) or "teacher": the student's PoseNet starts from the trained
-    # teacher's (same architecture). From scratch on a CPU budget, the sparse patch loss trains a PoseNet
-    # far more slowly than the teacher's dense reprojection loss does.
+    # teacher's (same architecture).
     pose_init: str = "random"
-    # "none" (ManyDepth) or "per_pixel": the cost standardised across the planes (learning.depth_net).
-    cost_normalisation: str = "none"
 
 
 @dataclass
 class LossConfig:
-    patch: float = 1.0  # lambda_1: (learnable) patch photometric loss
-    cross_teaching: float = 0.02  # lambda_2
-    self_teaching: float = 0.002  # lambda_3
-    smoothness: float = 1e-4  # lambda_4: edge-aware smoothness on mean-normalised inverse depth
-    # Not in the paper: the batch's typical depth is pulled back when it leaves this band (0 = off), so the
-    # free monocular scale cannot drift onto the decoder's sigmoid ends (learning.losses.scale_band_loss).
-    scale_band: float = 0.1
-    scale_band_mm: tuple[float, float] = (20.0, 80.0)
-    # Not in the paper: pull of the student's PoseNet toward classical two-view poses (DIS flow + essential
-    # matrix, geometry.two_view), rotation and translation direction only (0 = off).
-    pose_prior: float = 0.0
-    # Warp the photometric term with the prior's rotation and direction and the PoseNet's length (needs
-    # pose_prior > 0; see learning.model._prior_with_predicted_length).
+    """The student's loss weights (``learning.losses.LossWeights``); 0 switches a term off."""
+
+    patch: float = LossWeights.patch  # lambda_1: (learnable) patch photometric loss
+    cross_teaching: float = LossWeights.cross_teaching  # lambda_2
+    self_teaching: float = LossWeights.self_teaching  # lambda_3
+    smoothness: float = LossWeights.smoothness  # lambda_4: edge-aware smoothness
+    # Not in the paper: the batch's typical depth is pulled back when it leaves this band, so the free
+    # monocular scale cannot drift onto the decoder's sigmoid ends (learning.losses.scale_band_loss).
+    scale_band: float = LossWeights.scale_band
+    scale_band_mm: tuple[float, float] = (20.0, 80.0)  # the band, for the student and the teacher
+    # Not in the paper: pull of the PoseNet toward classical two-view poses (geometry.two_view).
+    pose_prior: float = LossWeights.pose_prior
+    # Not in the paper: the photometric term warps with the two-view pose, its length fitted to the depth
+    # (needs pose_prior > 0, which computes the prior).
     pose_prior_in_photometric: bool = False
-    # ... with the PoseNet's translation length ("posenet") or one fitted to the depth ("fitted").
-    pose_prior_length: str = "posenet"
-    ssim_alpha: float = 0.85
-
-
-@dataclass
-class AblationConfig:
-    """Rows of paper Tables 3 and 5: each switch is one option."""
-
-    cost_volume: bool = True  # CV
-    patch: str = "learnable"  # "pixel" (per-pixel photometric), "fixed" (PM, 3x3 stride 2), "learnable" (LPM)
-    cross_teaching: bool = True  # CT
-    self_teaching: bool = True  # ST
 
 
 @dataclass
@@ -100,10 +92,9 @@ class DataConfig:
     zero_cv_prob: float = 0.25  # ManyDepth: cost volume zeroed
     color_aug: bool = True
     frame_step_max: int = 1  # frames t-k, t, t+k with k drawn from 1..frame_step_max (more parallax)
-    # Synthetic training data generated on the fly when --data names "synthetic[:scene]" (see hybrid.train).
+    # Synthetic training data rendered on the fly when --data names "synthetic[:scene]" (hybrid.data.sources).
     synth_frames: int = 40
     synth_sequences: int = 4
-    num_workers: int = 0
 
 
 @dataclass
@@ -121,7 +112,8 @@ class OptimConfig:
 
 @dataclass
 class TeacherConfig:
-    """The AF-SfMLearner-style single-frame teacher's own schedule: flow first, then depth/pose/appearance."""
+    """The AF-SfMLearner-style single-frame teacher: its schedule (flow first, then depth/pose/appearance)
+    and its loss weights (``learning.teacher.TeacherLossWeights``, AF-SfMLearner's defaults)."""
 
     flow_epochs: int = 10
     depth_epochs: int = 20
@@ -130,11 +122,17 @@ class TeacherConfig:
     lr: float = 1e-4
     batch_size: int = 12
     frame_step_max: int = 1  # the teacher's own data.frame_step_max
-    # Not in AF-SfMLearner: "posenet" (its own), "two_view" or "two_view_drop": warp the pairs that have a
-    # trustworthy classical two-view pose with it, length fitted to the depth (learning.teacher); the other
-    # pairs use the PoseNet or are dropped. pose_fit pulls the PoseNet toward the fitted pose.
+    flow_smoothness: float = TeacherLossWeights.flow_smoothness
+    transform_constraint: float = TeacherLossWeights.transform_constraint
+    transform_smoothness: float = TeacherLossWeights.transform_smoothness
+    disparity_smoothness: float = TeacherLossWeights.disparity_smoothness
+    # Not in AF-SfMLearner: the gauge term on the depth scale (band loss.scale_band_mm; 0 = off).
+    scale_band: float = TeacherLossWeights.scale_band
+    # Not in AF-SfMLearner: "posenet" (its own) or "two_view_drop": the pairs that have a trustworthy classical
+    # two-view pose warp with it, length fitted to the depth, the others are left out (learning.teacher);
+    # pose_fit pulls the PoseNet toward the fitted pose.
     pose_source: str = "posenet"
-    pose_fit: float = 1.0
+    pose_fit: float = TeacherLossWeights.pose_fit
 
 
 @dataclass
@@ -143,32 +141,26 @@ class TrainConfig:
     seed: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    ablation: AblationConfig = field(default_factory=AblationConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     log_every: int = 50
-    image_log_every: int = 500
     checkpoint_every: int = 1000
     keep_last: int = 3
 
 
 def _paper() -> TrainConfig:
+    # The paper's method and setting and nothing else (DESIGN.md point 9); a test checks it key by key.
     return TrainConfig(preset="paper")
 
 
 def _cpu() -> TrainConfig:
-    # Small enough to learn something real in about an hour on 2 cores: 128x96, batch 4, 32 bins.
+    # Small enough to learn something real in about half an hour on 2 cores: 128x96, batch 4, 32 bins. Every
+    # departure from the paper is listed with its reason in the README (docs/experiments.md has the figures).
     cfg = TrainConfig(preset="cpu")
-    # Frame steps up to 3: at ~1 mm per frame the far lumen shows < 0.5 px of parallax at 128x96.
     cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6, frame_step_max=3)
     cfg.model = ModelConfig(num_bins=32, num_keypoints=384, pose_init="teacher")
-    # Classical two-view poses in both stages (geometry.two_view): its own PoseNet held the teacher at Abs
-    # Rel 0.19-0.21 on held-out frames. The student leans on its teacher harder than the paper's 0.02: at
-    # this budget the sparse patch loss alone leaves it behind the teacher (README, "The cpu preset").
-    cfg.loss = LossConfig(
-        pose_prior=1.0, pose_prior_in_photometric=True, pose_prior_length="fitted", cross_teaching=0.5
-    )
+    cfg.loss = LossConfig(scale_band=0.1, pose_prior=1.0, pose_prior_in_photometric=True, cross_teaching=0.5)
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(
         flow_max_steps=100,
@@ -176,24 +168,51 @@ def _cpu() -> TrainConfig:
         lr=2e-4,
         batch_size=4,
         frame_step_max=3,
+        scale_band=0.1,
         pose_source="two_view_drop",
     )
-    cfg.log_every, cfg.image_log_every, cfg.checkpoint_every = 10, 200, 100
+    cfg.log_every, cfg.checkpoint_every = 10, 100
     return cfg
 
 
 def _smoke() -> TrainConfig:
-    # Under a minute: tiny images, few bins, a handful of steps. For tests, not for results.
+    # Under a minute: tiny images, few bins, a handful of steps. For tests, not for results. The scale band
+    # keeps ten steps from drifting onto the decoder's ends.
     cfg = TrainConfig(preset="smoke")
     cfg.data = DataConfig(width=64, height=64, synth_frames=8, synth_sequences=1)
     cfg.model = ModelConfig(num_bins=16, num_keypoints=64)
+    cfg.loss = LossConfig(scale_band=0.1)
     cfg.optim = OptimConfig(lr=1e-3, batch_size=2, epochs=1000, max_steps=10, lr_step_epochs=1000)
-    cfg.teacher = TeacherConfig(flow_max_steps=3, depth_max_steps=3, lr=1e-3, batch_size=2)
-    cfg.log_every, cfg.image_log_every, cfg.checkpoint_every, cfg.keep_last = 1, 5, 5, 2
+    cfg.teacher = TeacherConfig(flow_max_steps=3, depth_max_steps=3, lr=1e-3, batch_size=2, scale_band=0.1)
+    cfg.log_every, cfg.checkpoint_every, cfg.keep_last = 1, 5, 2
     return cfg
 
 
 PRESETS = {"paper": _paper, "cpu": _cpu, "smoke": _smoke}
+
+TEACHER_WEIGHTS = (
+    "flow_smoothness",
+    "transform_constraint",
+    "transform_smoothness",
+    "disparity_smoothness",
+    "scale_band",
+    "pose_fit",
+)
+
+# Paper Table 3 (components) and Table 5 (patch form): the overrides of each row, on top of any preset.
+ABLATIONS: dict[str, tuple[str, ...]] = {
+    "table3-1": (
+        "model.cost_volume=false",
+        "model.patch=pixel",
+        "loss.cross_teaching=0",
+        "loss.self_teaching=0",
+    ),
+    "table3-2": ("model.patch=pixel", "loss.cross_teaching=0", "loss.self_teaching=0"),
+    "table3-3": ("loss.cross_teaching=0", "loss.self_teaching=0"),
+    "table3-4": ("loss.self_teaching=0",),
+    "table3-5": (),
+    "table5-pm": ("model.patch=fixed",),
+}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -311,16 +330,12 @@ def make_config(
 def _validate(cfg: TrainConfig, source: str) -> None:
     if cfg.model.bin_spacing not in ("linear", "inverse"):
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
-    if cfg.model.cost_normalisation not in ("none", "per_pixel"):
-        raise ConfigError(f"{source}: model.cost_normalisation must be 'none' or 'per_pixel'")
+    if cfg.model.patch not in PATCH_MODES:
+        raise ConfigError(f"{source}: model.patch must be one of {', '.join(PATCH_MODES)}")
     if cfg.model.pose_init not in ("random", "teacher"):
         raise ConfigError(f"{source}: model.pose_init must be 'random' or 'teacher'")
-    if cfg.loss.pose_prior_length not in ("posenet", "fitted"):
-        raise ConfigError(f"{source}: loss.pose_prior_length must be 'posenet' or 'fitted'")
-    if cfg.teacher.pose_source not in ("posenet", "two_view", "two_view_drop"):
-        raise ConfigError(f"{source}: teacher.pose_source must be 'posenet', 'two_view' or 'two_view_drop'")
-    if cfg.ablation.patch not in ("pixel", "fixed", "learnable"):
-        raise ConfigError(f"{source}: ablation.patch must be 'pixel', 'fixed' or 'learnable'")
+    if cfg.teacher.pose_source not in POSE_SOURCES:
+        raise ConfigError(f"{source}: teacher.pose_source must be one of {', '.join(POSE_SOURCES)}")
     if not 0 < cfg.model.d_min_init < cfg.model.d_max_init:
         raise ConfigError(f"{source}: need 0 < model.d_min_init < model.d_max_init")
     if not 0 < cfg.model.min_depth < cfg.model.max_depth:
@@ -330,6 +345,12 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     lo, hi = cfg.loss.scale_band_mm
     if not 0 < lo <= hi:
         raise ConfigError(f"{source}: need 0 < loss.scale_band_mm[0] <= loss.scale_band_mm[1]")
+    for section, names in (("loss", TERM_NAMES), ("teacher", TEACHER_WEIGHTS)):
+        for name in names:
+            if not getattr(getattr(cfg, section), name) >= 0:
+                raise ConfigError(f"{source}: {section}.{name} is a loss weight and must be >= 0")
+    if not any(getattr(cfg.loss, name) > 0 for name in TERM_NAMES):
+        raise ConfigError(f"{source}: every student loss weight is 0: nothing to train")
     if cfg.loss.pose_prior_in_photometric and cfg.loss.pose_prior <= 0:
         raise ConfigError(
             f"{source}: loss.pose_prior_in_photometric needs loss.pose_prior > 0 (the prior is computed then)"

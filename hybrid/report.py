@@ -9,13 +9,17 @@ import base64
 import html
 import io
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
+from collections.abc import Sequence as SequenceABC
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-__all__ = ["colorize_depth", "image_grid", "trajectory_figure", "HtmlReport", "png_bytes"]
+from geometry.files import write_text_atomic
+from hybrid.data.sequence import Sequence
+
+__all__ = ["colorize_depth", "image_grid", "trajectory_figure", "HtmlReport", "png_bytes", "sequence_report"]
 
 
 def colorize_depth(
@@ -43,7 +47,7 @@ def colorize_depth(
     return rgb
 
 
-def image_grid(images: Sequence[np.ndarray], cols: int = 5, pad: int = 2) -> np.ndarray:
+def image_grid(images: SequenceABC[np.ndarray], cols: int = 5, pad: int = 2) -> np.ndarray:
     """Tile RGB uint8 images of one size into a grid (row-major), separated by ``pad`` white pixels."""
     if not images:
         raise ValueError("image_grid needs at least one image")
@@ -115,7 +119,7 @@ class HtmlReport:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>"
         )
 
-    def table(self, header: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
+    def table(self, header: SequenceABC[str], rows: SequenceABC[SequenceABC[object]]) -> None:
         def cell(v: object) -> str:
             return html.escape(f"{v:.4g}" if isinstance(v, float) else str(v))
 
@@ -140,7 +144,41 @@ class HtmlReport:
         """Write atomically (temp file + rename) and return the path."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.render(), encoding="utf-8")
-        os.replace(tmp, path)
-        return path
+        return write_text_atomic(path, self.render())
+
+
+def sequence_report(seq: Sequence, path: Path, title: str) -> Path:
+    """Frames, depth and trajectory of a sequence with ground truth, as one HTML file."""
+    n = len(seq)
+    pick = np.unique(np.linspace(0, n - 1, min(n, 10)).round().astype(int))
+    rep = HtmlReport(title)
+    rep.text(f"{n} frames of {seq.width}x{seq.height} px; units {seq.units}; source {seq.source}.")
+    rep.heading("Frames")
+    rep.image(image_grid([seq.image(i) for i in pick], cols=5), f"frames {', '.join(map(str, pick))}")
+    if seq.has_depth:
+        depths = [seq.depth(i) for i in pick]
+        valid = np.concatenate([d[d > 0] for d in depths])
+        lo, hi = np.percentile(valid, [2, 98]) if valid.size else (1.0, 2.0)
+        rep.heading("Ground-truth depth")
+        rep.image(
+            image_grid([colorize_depth(d, lo, hi) for d in depths], cols=5),
+            f"depth {lo:.0f}-{hi:.0f} {seq.units} (bright = near)",
+        )
+        rep.table(
+            ["frame", "min", "median", "max"],
+            [
+                [int(i), float(d[d > 0].min()), float(np.median(d[d > 0])), float(d.max())]
+                for i, d in zip(pick, depths)
+                if (d > 0).any()
+            ],
+        )
+    if seq.has_poses:
+        centres = seq.world_from_camera[:, :3, 3]
+        steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+        rep.heading("Camera trajectory")
+        rep.image(trajectory_figure({"ground truth": centres}), "camera centres")
+        rep.text(
+            f"path length {steps.sum():.1f} {seq.units}; per-frame motion median {np.median(steps):.2f}, "
+            f"max {steps.max():.2f}; {int((steps < 0.05 * max(np.median(steps), 1e-9)).sum())} paused frames"
+        )
+    return rep.write(path)

@@ -10,7 +10,7 @@ channels at full resolution) is exposed as ``"penultimate"`` for the learnable-p
 Two depth ranges, on purpose (as in ManyDepth):
 - the *learned* range ``cost_volume.depth_range`` (d_min, d_max; an EMA of the predicted depth) only places the
   cost-volume planes;
-- the disparity -> depth conversion uses a *fixed* wide range ``min_depth .. max_depth`` (default 1 .. 300 mm).
+- the disparity -> depth conversion uses a *fixed* wide range ``min_depth .. max_depth`` (default 0.5 .. 300 mm).
   Converting inside the learned range instead would make the EMA collapse: the predicted minimum could never
   fall below d_min (nor the maximum rise above d_max), so the range could only shrink.
 Neither ``forward`` in training nor in evaluation mode changes the learned range: the training loop calls
@@ -26,14 +26,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from learning import defaults
 from learning.cost_volume import CostVolume
+from learning.layers import SkipDecoder
 from learning.resnet import ResNet, load_imagenet_weights, normalize_image, resnet18
 
 __all__ = [
     "FeatureExtractor",
-    "Conv3x3",
-    "ConvBlock",
-    "DepthDecoder",
     "disp_to_depth",
     "feature_intrinsics",
     "DepthNet",
@@ -69,82 +68,6 @@ class FeatureExtractor(nn.Module):
         return half, self.layer1(self.maxpool(half))
 
 
-class Conv3x3(nn.Module):
-    """3x3 convolution with reflection padding (Monodepth2); replicate padding on 1-pixel maps (32-pixel input)."""
-
-    def __init__(self, in_channels: int, out_channels: int):
-        super().__init__()
-        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size=3)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        mode = "reflect" if min(x.shape[-2:]) > 1 else "replicate"
-        return self.conv(F.pad(x, (1, 1, 1, 1), mode=mode))
-
-
-class ConvBlock(nn.Module):
-    """Conv3x3 followed by ELU (Monodepth2's decoder unit)."""
-
-    def __init__(self, in_channels: int, out_channels: int):
-        super().__init__()
-        self.conv = Conv3x3(in_channels, out_channels)
-        self.nonlin = nn.ELU(inplace=True)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.nonlin(self.conv(x))
-
-
-class DepthDecoder(nn.Module):
-    """Monodepth2 / ManyDepth depth decoder with skip connections.
-
-    ``forward(features)`` with the 5 encoder maps at 1/2 .. 1/32 -> ``{("disp", s): B,C,H/2^s,W/2^s}`` (sigmoid,
-    for ``s`` in ``scales``) and ``"penultimate"``: the scale-0 decoder map ``B,16,H,W`` that feeds the last
-    disparity conv.
-    """
-
-    num_ch_dec = (16, 32, 64, 128, 256)
-
-    def __init__(
-        self,
-        num_ch_enc: tuple[int, ...] = (64, 64, 128, 256, 512),
-        scales: tuple[int, ...] = (0, 1, 2, 3),
-        num_output_channels: int = 1,
-        use_skips: bool = True,
-    ):
-        super().__init__()
-        if len(num_ch_enc) != 5:
-            raise ValueError(f"num_ch_enc must list 5 encoder stages, got {num_ch_enc}")
-        if not scales or any(s not in range(4) for s in scales):
-            raise ValueError(f"scales must be a non-empty subset of 0..3, got {scales}")
-        self.num_ch_enc = tuple(num_ch_enc)
-        self.scales = tuple(sorted(scales))
-        self.use_skips = use_skips
-        convs: dict[str, nn.Module] = {}
-        for i in range(4, -1, -1):
-            ch_in = self.num_ch_enc[-1] if i == 4 else self.num_ch_dec[i + 1]
-            convs[f"upconv_{i}_0"] = ConvBlock(ch_in, self.num_ch_dec[i])
-            ch_in = self.num_ch_dec[i] + (self.num_ch_enc[i - 1] if use_skips and i > 0 else 0)
-            convs[f"upconv_{i}_1"] = ConvBlock(ch_in, self.num_ch_dec[i])
-        for s in self.scales:
-            convs[f"dispconv_{s}"] = Conv3x3(self.num_ch_dec[s], num_output_channels)
-        self.convs = nn.ModuleDict(convs)
-
-    def forward(self, features: list[torch.Tensor]) -> dict:
-        if len(features) != 5:
-            raise ValueError(f"expected 5 encoder feature maps, got {len(features)}")
-        outputs: dict = {}
-        x = features[-1]
-        for i in range(4, -1, -1):
-            x = self.convs[f"upconv_{i}_0"](x)
-            x = F.interpolate(x, scale_factor=2, mode="nearest")
-            if self.use_skips and i > 0:
-                x = torch.cat([x, features[i - 1]], dim=1)
-            x = self.convs[f"upconv_{i}_1"](x)
-            if i in self.scales:
-                outputs[("disp", i)] = torch.sigmoid(self.convs[f"dispconv_{i}"](x))
-        outputs["penultimate"] = x
-        return outputs
-
-
 def disp_to_depth(
     disp: torch.Tensor, min_depth: float, max_depth: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -161,14 +84,13 @@ def disp_to_depth(
 
 
 @torch.no_grad()
-def init_disparity_bias(decoder: nn.Module, depth: float, min_depth: float, max_depth: float) -> None:
-    """Set the disparity convs' biases so that zero features decode to ``depth`` (mm)."""
+def init_disparity_bias(decoder: SkipDecoder, depth: float, min_depth: float, max_depth: float) -> None:
+    """Set a sigmoid-disparity decoder's head biases so that zero features decode to ``depth`` (mm)."""
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     s = (1.0 / depth - min_disp) / (max_disp - min_disp)
     bias = float(torch.logit(torch.tensor(s)))
-    for name, module in decoder.convs.items():
-        if name.startswith("dispconv_"):
-            module.conv.bias.fill_(bias)
+    for head in decoder.heads().values():
+        head.conv.bias.fill_(bias)
 
 
 def feature_intrinsics(K: torch.Tensor, stride: int = MATCHING_STRIDE) -> torch.Tensor:
@@ -184,17 +106,6 @@ def feature_intrinsics(K: torch.Tensor, stride: int = MATCHING_STRIDE) -> torch.
     return K * scale
 
 
-def normalise_cost(cost: torch.Tensor, floor: float = 0.01) -> torch.Tensor:
-    """Each pixel's matching costs ``B,D,h,w`` standardised across the D planes: ``(c - mean) / (std +
-    floor * mean)``. On cpu students the raw cost varied across the planes by 0.5-6% of its level (median),
-    next to 64 feature channels of order 1 (``scripts/probe_cost_volume.py``); standardising makes the
-    planes' differences the signal. The floor keeps flat (textureless) pixels near zero; an all-zero pixel (no
-    valid source) stays zero."""
-    mean = cost.mean(dim=1, keepdim=True)
-    std = cost.std(dim=1, keepdim=True)
-    return (cost - mean) / (std + floor * mean.abs() + 1e-6)
-
-
 class DepthNet(nn.Module):
     """ManyDepth-style multi-frame depth network (see the module docstring for the design).
 
@@ -202,35 +113,29 @@ class DepthNet(nn.Module):
         num_bins, d_min, d_max, spacing, chunk: the cost volume (``learning.cost_volume.CostVolume``); d_min and
             d_max (mm) only initialise the learned plane range.
         pretrained_path: optional local torchvision ResNet-18 ``.pth`` (ImageNet); default random init.
-        min_depth, max_depth: the fixed disparity -> depth conversion range in mm (default 1 .. 300: closer than an
+        min_depth, max_depth: the fixed disparity -> depth conversion range in mm (default 0.5 .. 300: closer than an
             endoscope focuses, twice the 150 mm evaluation cap so plausible depths stay off the sigmoid's tails).
         use_cost_volume: False is the "no cost volume" ablation: zeros take the cost volume's place, so the
             encoder has the same input shape (and the same parameters) as the full model.
         scales: decoder output scales (subset of 0..3 that includes 0).
         range_momentum: EMA momentum of the learned range (``update_depth_range``).
-        cost_normalisation: "none" (ManyDepth) or "per_pixel" (:func:`normalise_cost`: each pixel's costs
-            standardised across the planes before the reduce conv).
     """
 
     def __init__(
         self,
-        num_bins: int = 96,
-        d_min: float = 5.0,
-        d_max: float = 150.0,
-        spacing: str = "linear",
+        num_bins: int = defaults.NUM_BINS,
+        d_min: float = defaults.D_MIN_INIT,
+        d_max: float = defaults.D_MAX_INIT,
+        spacing: str = defaults.BIN_SPACING,
         pretrained_path: str | Path | None = None,
-        min_depth: float = 1.0,
-        max_depth: float = 300.0,
+        min_depth: float = defaults.MIN_DEPTH,
+        max_depth: float = defaults.MAX_DEPTH,
         use_cost_volume: bool = True,
         chunk: int | None = None,
         scales: tuple[int, ...] = (0, 1, 2, 3),
-        range_momentum: float = 0.99,
-        cost_normalisation: str = "none",
+        range_momentum: float = defaults.RANGE_MOMENTUM,
     ):
         super().__init__()
-        if cost_normalisation not in ("none", "per_pixel"):
-            raise ValueError(f"cost_normalisation must be 'none' or 'per_pixel', got {cost_normalisation!r}")
-        self.cost_normalisation = cost_normalisation
         if 0 not in scales:
             raise ValueError(f"scales must include 0 (the full-resolution output), got {scales}")
         if not 0 < min_depth < max_depth:
@@ -254,7 +159,9 @@ class DepthNet(nn.Module):
         )
         self.layer2, self.layer3, self.layer4 = resnet.layer2, resnet.layer3, resnet.layer4
         self.num_ch_enc = (64, 64, 128, 256, 512)
-        self.decoder = DepthDecoder(self.num_ch_enc, scales=self.scales)
+        self.decoder = SkipDecoder(
+            self.num_ch_enc, scales=self.scales, activation="sigmoid", head_name="dispconv"
+        )
 
     # ------------------------------------------------------------------------------------------------------
     def match_features(self, images: torch.Tensor) -> torch.Tensor:
@@ -340,8 +247,6 @@ class DepthNet(nn.Module):
                 with torch.no_grad():
                     source_features = self.match_features(sources.flatten(0, 1)).unflatten(0, (B, V))
             cost = self.cost_volume(tgt_feat, source_features, src_from_tgt, feature_intrinsics(K), src_valid)
-            if self.cost_normalisation == "per_pixel":
-                cost = normalise_cost(cost)
         else:
             cost = tgt_feat.new_zeros(B, self.num_bins, *tgt_feat.shape[-2:])
         if zero_cost_volume is not None:
@@ -352,9 +257,10 @@ class DepthNet(nn.Module):
         f3 = self.layer3(f2)
         f4 = self.layer4(f3)
         features = [half, tgt_feat, f2, f3, f4]
-        outputs = self.decoder(features)
+        disps, penultimate = self.decoder(features)
+        outputs: dict = {"penultimate": penultimate}
         for s in self.scales:
-            disp = outputs[("disp", s)]
+            disp = outputs[("disp", s)] = disps[s]
             if s > 0:
                 disp = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False)
             outputs[("depth", s)] = disp_to_depth(disp, self.min_depth, self.max_depth)[1]

@@ -9,10 +9,8 @@ pixels that count, so the weights (1, 0.02, 0.002, 1e-4) do not depend on the im
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import Literal
+from dataclasses import dataclass
 
 import torch
 
@@ -20,7 +18,6 @@ from geometry.photometric import edge_aware_smoothness, photometric_error
 
 __all__ = [
     "LossWeights",
-    "Ablation",
     "TERM_NAMES",
     "median_align",
     "relative_difference",
@@ -29,11 +26,10 @@ __all__ = [
     "smoothness_loss",
     "scale_band_loss",
     "pose_prior_loss",
+    "pose_fit_loss",
     "min_reprojection_loss",
     "total_loss",
 ]
-
-logger = logging.getLogger(__name__)
 
 _EPS = 1e-7
 
@@ -42,76 +38,30 @@ TERM_NAMES = ("patch", "cross_teaching", "self_teaching", "smoothness", "scale_b
 
 @dataclass(frozen=True)
 class LossWeights:
-    """lambda_1..lambda_4 of paper Eq. 14. ``patch`` weighs the photometric term, whatever its form."""
+    """lambda_1..lambda_4 of paper Eq. 14 and two terms that are not the paper's. A weight of 0 switches its
+    term off: the model then does not compute it (cross- and self-teaching skip their forward passes).
+
+    ``patch`` weighs the photometric term, whatever its form (``learning.model.ModelSettings.patch``);
+    ``scale_band`` the gauge term :func:`scale_band_loss` (not in the paper); ``pose_prior`` the pull of the
+    PoseNet toward classical two-view poses (:func:`pose_prior_loss` / :func:`pose_fit_loss`; not in the
+    paper). The defaults are the paper's (DESIGN.md point 7).
+    """
 
     patch: float = 1.0
     cross_teaching: float = 0.02
     self_teaching: float = 0.002
     smoothness: float = 1e-4
-    scale_band: float = 0.1  # not in the paper: keeps the depth scale (a free gauge) off the sigmoid's ends
-    pose_prior: float = 0.0  # not in the paper: pull of the PoseNet toward classical two-view poses
-
-
-@dataclass(frozen=True)
-class Ablation:
-    """Which components are on (paper Table 3: CV, LPM, CT, ST), plus two more switches.
-
-    - ``cost_volume``: the DepthNet builds a cost volume (read by the model, not by :func:`total_loss`).
-    - ``learnable_patchmatch``: patch photometric loss with learned offsets (LPM).
-    - ``fixed_patchmatch``: patch photometric loss with the fixed 3x3 pattern instead (needs LPM off).
-    - with both off, the photometric term is the per-pixel :func:`min_reprojection_loss`.
-    - ``cross_teaching`` / ``self_teaching`` / ``smoothness``: whether those terms enter the total.
-    - ``scale_band``: the gauge term :func:`scale_band_loss` (not one of the paper's components).
-    - ``pose_prior``: :func:`pose_prior_loss` against classical two-view poses (not the paper's; off by default).
-    """
-
-    cost_volume: bool = True
-    learnable_patchmatch: bool = True
-    cross_teaching: bool = True
-    self_teaching: bool = True
-    fixed_patchmatch: bool = False
-    smoothness: bool = True
-    scale_band: bool = True
-    pose_prior: bool = False
+    scale_band: float = 0.0
+    pose_prior: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.learnable_patchmatch and self.fixed_patchmatch:
-            raise ValueError("learnable_patchmatch and fixed_patchmatch exclude each other; switch one off")
-        if self.self_teaching and not self.cost_volume:
-            logger.warning("self-teaching without a cost volume only compares two single-frame predictions")
-
-    @property
-    def photometric_mode(self) -> Literal["learnable", "fixed", "pixel"]:
-        """Form of the photometric term: learnable patchmatch, fixed 3x3 pattern, or per pixel."""
-        if self.learnable_patchmatch:
-            return "learnable"
-        return "fixed" if self.fixed_patchmatch else "pixel"
+        bad = {name: getattr(self, name) for name in TERM_NAMES if not getattr(self, name) >= 0}
+        if bad:
+            raise ValueError(f"loss weights must be >= 0, got {bad}")
 
     def enabled_terms(self) -> tuple[str, ...]:
-        """Names of the loss terms that enter the total, in :data:`TERM_NAMES` order."""
-        on = {
-            "patch": True,
-            "cross_teaching": self.cross_teaching,
-            "self_teaching": self.self_teaching,
-            "smoothness": self.smoothness,
-            "scale_band": self.scale_band,
-            "pose_prior": self.pose_prior,
-        }
-        return tuple(name for name in TERM_NAMES if on[name])
-
-    @classmethod
-    def table3(cls, row_id: int) -> Ablation:
-        """The configuration of row ``row_id`` (1..5) of paper Table 3."""
-        rows = {
-            1: dict(cost_volume=False, learnable_patchmatch=False, cross_teaching=False, self_teaching=False),
-            2: dict(cost_volume=True, learnable_patchmatch=False, cross_teaching=False, self_teaching=False),
-            3: dict(cost_volume=True, learnable_patchmatch=True, cross_teaching=False, self_teaching=False),
-            4: dict(cost_volume=True, learnable_patchmatch=True, cross_teaching=True, self_teaching=False),
-            5: dict(cost_volume=True, learnable_patchmatch=True, cross_teaching=True, self_teaching=True),
-        }
-        if row_id not in rows:
-            raise ValueError(f"Table 3 has rows 1..5, got {row_id}")
-        return cls(**rows[row_id])
+        """Names of the terms with a positive weight, in :data:`TERM_NAMES` order."""
+        return tuple(name for name in TERM_NAMES if getattr(self, name) > 0)
 
 
 def _check_depth(name: str, depth: torch.Tensor) -> None:
@@ -334,32 +284,32 @@ def min_reprojection_loss(
 
 
 def total_loss(
-    terms: Mapping[str, torch.Tensor], weights: LossWeights | None = None, ablation: Ablation | None = None
+    terms: Mapping[str, torch.Tensor], weights: LossWeights | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Weighted total (paper Eq. 14) of the enabled terms.
+    """Weighted total (paper Eq. 14) of the terms with a positive weight.
 
-    Args: terms maps names in :data:`TERM_NAMES` to scalar tensors. Every term that ``ablation`` enables must
-    be present; a switched-off term may be absent and is ignored when present. Unknown names raise (a typo
-    would otherwise silently drop a term).
+    Args: terms maps names in :data:`TERM_NAMES` to scalar tensors. Every term with a positive weight must be
+    present; a term of weight 0 may be absent and is ignored when present. Unknown names raise (a typo would
+    otherwise silently drop a term).
     Returns: the total (with graph) and a log dict with each enabled term's unweighted value and "total".
     """
     weights = LossWeights() if weights is None else weights
-    ablation = Ablation() if ablation is None else ablation
     unknown = set(terms) - set(TERM_NAMES)
     if unknown:
         raise ValueError(f"unknown loss terms {sorted(unknown)}; expected some of {TERM_NAMES}")
-    enabled = ablation.enabled_terms()
+    enabled = weights.enabled_terms()
+    if not enabled:
+        raise ValueError("every loss weight is 0: nothing to train")
     missing = [name for name in enabled if name not in terms]
     if missing:
-        raise ValueError(f"loss terms {missing} are enabled by the ablation but were not given")
-    weight_of = {f.name: getattr(weights, f.name) for f in fields(weights)}
+        raise ValueError(f"loss terms {missing} have a positive weight but were not given")
     total = None
     log: dict[str, float] = {}
     for name in enabled:
         value = terms[name]
         if value.ndim != 0:
             raise ValueError(f"loss term {name!r} must be a scalar, got shape {tuple(value.shape)}")
-        weighted = weight_of[name] * value
+        weighted = getattr(weights, name) * value
         total = weighted if total is None else total + weighted
         log[name] = float(value.detach())
     log["total"] = float(total.detach())

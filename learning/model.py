@@ -1,29 +1,27 @@
 """The paper's multi-frame model and its training step, written as a pipeline.
 
 predict poses -> build the cost volume -> predict depth -> synthesise views (patch / pixel photometric
-loss) -> gauge term on the depth scale -> cross-teaching against the frozen single-frame teacher -> self-teaching against the depth from
-appearance-simulated frames -> smoothness -> weighted total.
+loss) -> smoothness -> gauge term on the depth scale -> pose prior -> cross-teaching against the frozen
+single-frame teacher -> self-teaching against the depth from appearance-simulated frames -> weighted total.
 
-The batch layout is the one of ``hybrid.data.samples.TripletDataset`` (collated): ``images`` /
-``images_aug`` ``B,F,3,H,W`` with the target first, ``offsets`` ``B,F`` (frame offsets from the target),
-``loss_sources`` ``B,S`` and ``lookup`` ``B,V`` (indices into the frames), ``lookup_valid`` ``B,V``,
-``static`` / ``zero_cv`` ``B``, ``K`` ``B,3,3``, ``mask`` ``B,1,H,W``, ``keypoints_xy`` ``B,N,2`` and
-``keypoints_valid`` ``B,N``. Networks see the colour-augmented frames; losses compare the original ones.
+The batch is the contract of :mod:`learning.batch`. Networks see the colour-augmented frames; losses compare
+the original ones.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from geometry.two_view import fitted_priors
 from geometry.warp import warp_image
+from learning import defaults
 from learning.appearance import AppearanceSimulator
+from learning.batch import KEYPOINT_KEYS, MODEL_KEYS, POSE_PRIOR_KEYS, check_batch
 from learning.depth_net import DepthNet, init_disparity_bias
 from learning.losses import (
-    Ablation,
     LossWeights,
     cross_teaching_loss,
     min_reprojection_loss,
@@ -37,55 +35,43 @@ from learning.losses import (
 from learning.patchmatch import LearnablePatchmatch, patch_photometric_loss
 from learning.pose_net import PoseNet
 
-__all__ = ["ModelSettings", "MultiFrameDepthModel"]
+__all__ = ["PATCH_MODES", "ModelSettings", "MultiFrameDepthModel"]
+
+
+PATCH_MODES = ("pixel", "fixed", "learnable")
 
 
 @dataclass(frozen=True)
 class ModelSettings:
-    """Architecture settings (the ``model`` part of a run config)."""
+    """The student's architecture (the ``model`` part of a run config) and the two switches of paper Table 3
+    that change it: ``cost_volume`` (CV) and the form of the photometric term ``patch`` ("learnable": LPM,
+    "fixed": the 3x3 stride-2 pattern of P2Net, "pixel": per-pixel Monodepth2 loss). The loss terms are
+    switched by their weights (:class:`learning.losses.LossWeights`)."""
 
-    num_bins: int = 96
-    bin_spacing: str = "linear"
-    d_min_init: float = 10.0
-    d_max_init: float = 150.0
-    min_depth: float = 0.5
-    max_depth: float = 300.0
-    range_momentum: float = 0.99
+    num_bins: int = defaults.NUM_BINS
+    bin_spacing: str = defaults.BIN_SPACING
+    d_min_init: float = defaults.D_MIN_INIT
+    d_max_init: float = defaults.D_MAX_INIT
+    min_depth: float = defaults.MIN_DEPTH
+    max_depth: float = defaults.MAX_DEPTH
+    range_momentum: float = defaults.RANGE_MOMENTUM
     pretrained_path: str = ""
-    patch_stride: int = 2
-    correlation_window: int = 9
+    patch_stride: int = defaults.PATCH_STRIDE
+    correlation_window: int = defaults.CORRELATION_WINDOW
     cost_volume_chunk: int | None = None  # None: sized automatically
-    translation_scale: float = 100.0
-    cost_normalisation: str = "none"  # "per_pixel": learning.depth_net.normalise_cost
-    scale_band: tuple[float, float] = (20.0, 80.0)  # mm: where the gauge term lets the depth scale roam
-    # The photometric term warps with the classical two-view rotation and translation direction (where the
-    # batch's prior is valid) and only the PoseNet's translation length; see photometric_term.
+    translation_scale: float = defaults.TRANSLATION_SCALE
+    cost_volume: bool = True
+    patch: str = "learnable"
+    scale_band_mm: tuple[float, float] = (20.0, 80.0)  # where the gauge term lets the depth scale roam
+    # The photometric term warps with the classical two-view pose where the batch's prior is trusted: its
+    # rotation and direction, and the translation length that makes the current depth reproduce the prior's
+    # flow correspondences (geometry.two_view.fitted_priors); the pose-prior term then pulls the PoseNet
+    # toward that pose, length included.
     prior_pose_in_photometric: bool = False
-    # Its translation length: "posenet" (the PoseNet's) or "fitted" (the length that makes the current depth
-    # reproduce the prior's flow correspondences, geometry.two_view.with_fitted_length; the pose-prior term
-    # then also pulls the PoseNet's length to it).
-    prior_length: str = "posenet"
-    ablation: Ablation = field(default_factory=Ablation)
 
-
-def _prior_with_predicted_length(
-    predicted: torch.Tensor, prior: torch.Tensor, valid: torch.Tensor
-) -> torch.Tensor:
-    """``B,S,4,4`` poses: the prior's rotation and translation direction scaled by the predicted translation's
-    length where ``valid`` (``B,S``), the prediction elsewhere.
-
-    Depth and pose co-adapt under self-supervision: on the cpu runs the PoseNet drifted to 20-50 degrees of
-    translation-direction error while the depth flattened to fit it. Warping with the classical direction
-    (about 7-11 degrees off on synthetic frames) breaks that loop; the PoseNet's length still sets the scale
-    (the gradient reaches it) and the pose-prior term trains its direction for inference.
-    """
-    prior = prior.to(predicted.dtype).detach()
-    direction = prior[..., :3, 3] / prior[..., :3, 3].norm(dim=-1, keepdim=True).clamp(min=1e-6)
-    length = predicted[..., :3, 3].norm(dim=-1, keepdim=True)
-    mixed = torch.cat(
-        [torch.cat([prior[..., :3, :3], (direction * length).unsqueeze(-1)], -1), prior[..., 3:, :]], -2
-    )
-    return torch.where(valid.bool().view(*valid.shape, 1, 1), mixed, predicted)
+    def __post_init__(self) -> None:
+        if self.patch not in PATCH_MODES:
+            raise ValueError(f"patch must be one of {PATCH_MODES}, got {self.patch!r}")
 
 
 class MultiFrameDepthModel(nn.Module):
@@ -104,18 +90,16 @@ class MultiFrameDepthModel(nn.Module):
             pretrained_path=pretrained,
             min_depth=s.min_depth,
             max_depth=s.max_depth,
-            use_cost_volume=s.ablation.cost_volume,
+            use_cost_volume=s.cost_volume,
             chunk=s.cost_volume_chunk,
             range_momentum=s.range_momentum,
-            cost_normalisation=s.cost_normalisation,
         )
         self.pose_net = PoseNet(pretrained_path=pretrained, translation_scale=s.translation_scale)
-        mode = s.ablation.photometric_mode
         self.patchmatch = (
             LearnablePatchmatch(
-                window=s.correlation_window, stride=s.patch_stride, learnable=mode == "learnable"
+                window=s.correlation_window, stride=s.patch_stride, learnable=s.patch == "learnable"
             )
-            if mode != "pixel"
+            if s.patch != "pixel"
             else None
         )
         self.appearance = AppearanceSimulator()
@@ -158,7 +142,10 @@ class MultiFrameDepthModel(nn.Module):
     # ------------------------------------------------------------------------------------------------------
     # Training
     # ------------------------------------------------------------------------------------------------------
-    def _cost_volume_inputs(self, batch: dict, images_aug: torch.Tensor, poses: dict[int, torch.Tensor]):
+    def cost_volume_inputs(self, batch: dict, images_aug: torch.Tensor, poses: dict[int, torch.Tensor]):
+        """What the DepthNet's cost volume gets for ``batch``: (sources ``B,V,3,H,W``, src_from_tgt ``B,V,4,4``
+        without gradient, lookup_valid ``B,V``, zero_cv ``B``), with ManyDepth's static-camera augmentation
+        applied."""
         B = images_aug.shape[0]
         lookup = batch["lookup"][0]
         offsets = batch["offsets"][0]
@@ -174,7 +161,7 @@ class MultiFrameDepthModel(nn.Module):
         return sources, src_from_tgt, batch["lookup_valid"].bool(), batch["zero_cv"].bool()
 
     @staticmethod
-    def _loss_source_poses(batch: dict, poses: dict[int, torch.Tensor]) -> torch.Tensor:
+    def loss_source_poses(batch: dict, poses: dict[int, torch.Tensor]) -> torch.Tensor:
         """``src_from_tgt`` ``B,S,4,4`` of the loss sources (t-1, t+1), from the poses keyed by offset."""
         offsets = batch["offsets"][0]
         return torch.stack([poses[int(offsets[i])] for i in batch["loss_sources"][0]], 1)
@@ -183,16 +170,10 @@ class MultiFrameDepthModel(nn.Module):
         self, batch: dict, outputs: dict, poses: dict[int, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """``src_from_tgt`` ``B,S,4,4`` that the photometric term warps the loss sources with, and (with
-        ``prior_length="fitted"``) the fitted classical poses ``B,S,4,4`` and where they are trusted ``B,S``."""
-        predicted = self._loss_source_poses(batch, poses)
+        ``prior_pose_in_photometric``) the fitted classical poses ``B,S,4,4`` and where they are trusted ``B,S``."""
+        predicted = self.loss_source_poses(batch, poses)
         if not (self.settings.prior_pose_in_photometric and "pose_prior" in batch):
             return predicted, None, None
-        if self.settings.prior_length == "posenet":
-            return (
-                _prior_with_predicted_length(predicted, batch["pose_prior"], batch["pose_prior_valid"]),
-                None,
-                None,
-            )
         fitted, trusted = fitted_priors(
             outputs[("depth", self.depth_net.scales[0])],
             batch["pose_prior"],
@@ -218,7 +199,7 @@ class MultiFrameDepthModel(nn.Module):
         if src_from_tgt is None:
             src_from_tgt = self.photometric_poses(batch, outputs, poses)[0]
         scales = self.depth_net.scales
-        mode = self.settings.ablation.photometric_mode
+        mode = self.settings.patch
         support = None
         if mode != "pixel":
             support = self.patchmatch(outputs["penultimate"], batch["keypoints_xy"])
@@ -267,40 +248,40 @@ class MultiFrameDepthModel(nn.Module):
         weights: LossWeights | None = None,
         update_range: bool = True,
     ) -> tuple[torch.Tensor, dict[str, float], dict]:
-        """One training step's losses. Returns (total, log dict of floats, depth outputs)."""
-        ablation = self.settings.ablation
+        """One training step's losses on a ``learning.batch`` batch; a term of weight 0 is not computed.
+        Returns (total, log dict of floats, depth outputs)."""
         weights = weights or LossWeights()
+        require = MODEL_KEYS + (KEYPOINT_KEYS if self.settings.patch != "pixel" else ())
+        check_batch(batch, require + (POSE_PRIOR_KEYS if weights.pose_prior > 0 else ()))
         images_aug = batch["images_aug"]
         target_aug = images_aug[:, 0]
         K, mask = batch["K"], batch["mask"]
 
         poses = self.predict_poses(images_aug, batch["offsets"])
-        sources, src_from_tgt, src_valid, zero_cv = self._cost_volume_inputs(batch, images_aug, poses)
+        sources, src_from_tgt, src_valid, zero_cv = self.cost_volume_inputs(batch, images_aug, poses)
         outputs = self.depth_net(target_aug, sources, src_from_tgt, K, src_valid, zero_cv)
         if update_range and self.training:
             self.depth_net.update_depth_range(outputs["depth"], mask)
 
         photometric_poses, fitted, trusted = self.photometric_poses(batch, outputs, poses)
-        terms = {"patch": self.photometric_term(batch, outputs, poses, photometric_poses)}
-        if ablation.smoothness:
+        terms = {}
+        if weights.patch > 0:
+            terms["patch"] = self.photometric_term(batch, outputs, poses, photometric_poses)
+        if weights.smoothness > 0:
             target = batch["images"][:, 0]
             terms["smoothness"] = sum(
                 smoothness_loss(outputs[("disp", s)], target) / (2**s) for s in self.depth_net.scales
             )
-        if ablation.scale_band:
-            terms["scale_band"] = scale_band_loss(outputs["depth"], self.settings.scale_band, mask)
-        if ablation.pose_prior:
-            if "pose_prior" not in batch:
-                raise ValueError(
-                    "the pose prior is on but the batch has no 'pose_prior' (TripletDataset pose_prior)"
-                )
+        if weights.scale_band > 0:
+            terms["scale_band"] = scale_band_loss(outputs["depth"], self.settings.scale_band_mm, mask)
+        if weights.pose_prior > 0:
             if fitted is not None:
-                terms["pose_prior"] = pose_fit_loss(self._loss_source_poses(batch, poses), fitted, trusted)
+                terms["pose_prior"] = pose_fit_loss(self.loss_source_poses(batch, poses), fitted, trusted)
             else:
                 terms["pose_prior"] = pose_prior_loss(
-                    self._loss_source_poses(batch, poses), batch["pose_prior"], batch["pose_prior_valid"]
+                    self.loss_source_poses(batch, poses), batch["pose_prior"], batch["pose_prior_valid"]
                 )
-        if ablation.cross_teaching:
+        if weights.cross_teaching > 0:
             if teacher is None:
                 raise ValueError(
                     "cross-teaching is on but no teacher was given (train the teacher stage first)"
@@ -308,13 +289,13 @@ class MultiFrameDepthModel(nn.Module):
             with torch.no_grad():
                 teacher_depth = teacher.predict_depth(target_aug)
             terms["cross_teaching"] = cross_teaching_loss(outputs["depth"], teacher_depth, mask)
-        if ablation.self_teaching:
+        if weights.self_teaching > 0:
             target_sim, sources_sim, unoccluded = self.appearance(target_aug, sources)
             outputs_sim = self.depth_net(target_sim, sources_sim, src_from_tgt, K, src_valid, zero_cv)
             terms["self_teaching"] = self_teaching_loss(
                 outputs["depth"], outputs_sim["depth"], unoccluded * mask
             )
-        total, log = total_loss(terms, weights, ablation)
+        total, log = total_loss(terms, weights)
         log["d_min"] = float(self.depth_net.cost_volume.depth_range.d_min)
         log["d_max"] = float(self.depth_net.cost_volume.depth_range.d_max)
         outputs["poses"] = poses

@@ -49,7 +49,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from geometry.camera import _check_k
+from geometry.camera import check_intrinsics
 from geometry.photometric import C1, C2
 from geometry.warp import pixels_to_grid
 
@@ -210,7 +210,7 @@ def patch_photometric_loss(
         raise ValueError(f"depth must be {B},1,{H},{W}, got {tuple(depth.shape)}")
     if src_from_tgt.shape != (B, S, 4, 4):
         raise ValueError(f"src_from_tgt must be {B},{S},4,4, got {tuple(src_from_tgt.shape)}")
-    _check_k(K)
+    check_intrinsics(K)
     if K.shape[0] != B:
         raise ValueError(f"K must be {B},3,3, got {tuple(K.shape)}")
     if keypoints_xy.ndim != 3 or keypoints_xy.shape[0] != B or keypoints_xy.shape[-1] != 2:

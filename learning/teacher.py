@@ -1,18 +1,15 @@
 """Single-frame AF-SfMLearner-style teacher for cross-teaching (Shao et al. 2022, "Self-supervised monocular
 depth and ego-motion estimation in endoscopy: appearance flow to the rescue").
 
-Four networks, each a ResNet-18 encoder (``learning.resnet.ResNetEncoder``) with a Monodepth2-style decoder:
+Four networks, each a ResNet-18 encoder (``learning.resnet.ResNetEncoder``) with the shared skip decoder
+(``learning.layers.SkipDecoder``):
 
-- ``depth_encoder`` / ``depth_decoder``: single-frame depth (``DepthDecoder``, sigmoid disparity converted by
-  ``disp_to_depth`` in the fixed range ``min_depth .. max_depth``).
+- ``depth_encoder`` / ``depth_decoder``: single-frame depth (sigmoid disparity converted by ``disp_to_depth``
+  in the fixed range ``min_depth .. max_depth``).
 - ``pose_net``: ``learning.pose_net.PoseNet`` on the frame pair.
-- ``flow_net`` (AF-SfMLearner's "position" network): two stacked frames -> dense optical flow at 4 scales.
-  ``flow_net(reference, other)[s]`` is ``B,2,H/2^s,W/2^s`` (dx, dy) in full-resolution pixels: reference pixel
-  p corresponds to pixel p + flow(p) of ``other``. The backward flow (source -> target) gives the occlusion
-  mask: target pixels that no source pixel lands on (forward splatting) are occluded in that source.
-- ``appearance_net`` (the "transform" network): flow-registered source and target -> a brightness residual
-  ``B,3`` (tanh) that corrects the target where it is unoccluded:
-  ``refined = clamp(target + residual * occ)``.
+- ``flow_net`` and ``appearance_net``: optical flow and appearance flow (``learning.flow``); the flow
+  registers a source onto the target, the appearance residual corrects the target's brightness where it is
+  unoccluded: ``refined = clamp(target + residual * occ)``.
 
 Stage-wise training (AF-SfMLearner's trainer alternates the two per batch; the training loop decides):
 
@@ -23,15 +20,11 @@ Stage-wise training (AF-SfMLearner's trainer alternates the two per batch; the t
   |refined - registered|, the appearance residual's smoothness (edge-aware on the target-registration
   residual), and edge-aware smoothness of the mean-normalised disparity.
 
-Not in AF-SfMLearner: ``pose_source="two_view"`` warps each pair that has a trustworthy classical two-view
-pose (``geometry.two_view``: rotation and direction from the essential matrix) with that pose, its length
-fitted to the current (detached) depth map by :func:`geometry.two_view.fitted_priors`; the other
-pairs use the PoseNet ("two_view") or are left out ("two_view_drop"). The PoseNet then learns that pose (the
-``pose_fit`` term: rotation and direction chords plus the log-length gap). In ``scripts/pose_oracle.py``
-(this depth net alone, 300 steps, held-out synthetic frames; mean of the last three evaluations) the dense
-loss reaches Abs Rel 0.120 with the true poses, 0.149 with the two-view rotation and direction and the true
-length, 0.140 with the fitted length; supervised by the true depth, 0.083. The full teacher with its own
-PoseNet peaked at 0.186 and then degraded to 0.207 (depth and pose co-adapt); with ``two_view_drop``, 0.134.
+Not in AF-SfMLearner: ``pose_source="two_view_drop"`` warps each pair that has a trustworthy classical
+two-view pose (``geometry.two_view``: rotation and direction from the essential matrix) with that pose, its
+length fitted to the current (detached) depth map by :func:`geometry.two_view.fitted_priors`, and leaves the
+other pairs out of the photometric term. The PoseNet then learns that pose (the ``pose_fit`` term: rotation
+and direction chords plus the log-length gap). Why and what it measured: ``docs/experiments.md``.
 Frozen sub-networks run in evaluation mode under ``torch.no_grad`` inside :meth:`AFTeacher.teacher_losses`,
 so a stage's loss sends gradient to that stage's networks only, whatever mode the caller left them in.
 """
@@ -49,31 +42,30 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geometry.camera import pixel_grid
 from geometry.photometric import edge_aware_smoothness, photometric_error
 from geometry.two_view import fitted_priors
-from geometry.warp import pixels_to_grid, warp_image
-from learning.depth_net import Conv3x3, ConvBlock, DepthDecoder, disp_to_depth, init_disparity_bias
+from geometry.warp import warp_image
+from learning import defaults
+from learning.depth_net import disp_to_depth, init_disparity_bias
+from learning.flow import (
+    AppearanceFlowNet,
+    FlowNet,
+    appearance_smoothness,
+    field_smoothness,
+    flow_occlusion_mask,
+    warp_with_flow,
+)
+from learning.layers import SkipDecoder, upsample_to
 from learning.losses import pose_fit_loss, scale_band_loss
 from learning.pose_net import PoseNet
 from learning.resnet import ResNetEncoder
 
-__all__ = [
-    "TeacherLossWeights",
-    "FieldDecoder",
-    "FlowNet",
-    "AppearanceFlowNet",
-    "warp_with_flow",
-    "flow_occlusion_mask",
-    "field_smoothness",
-    "appearance_smoothness",
-    "AFTeacher",
-]
+__all__ = ["TeacherLossWeights", "POSE_SOURCES", "AFTeacher"]
 
 logger = logging.getLogger(__name__)
 
 Stage = Literal["flow", "depth"]
-POSE_SOURCES = ("posenet", "two_view", "two_view_drop")
+POSE_SOURCES = ("posenet", "two_view_drop")
 _SIZE_MULTIPLE = 32  # five stride-2 encoder stages; the decoders' x2 upsampling must land on the skips
 
 
@@ -86,194 +78,15 @@ class TeacherLossWeights:
     transform_constraint: float = 0.01
     transform_smoothness: float = 0.01
     disparity_smoothness: float = 1e-4
-    # Not in AF-SfMLearner: the gauge term of learning.losses.scale_band_loss (0 = off). Without it, a cpu
-    # run with frame steps up to 3 saturated at max_depth (300 mm) everywhere within 300 depth steps.
-    scale_band: float = 0.1
+    # Not in AF-SfMLearner: the gauge term of learning.losses.scale_band_loss (0 = off, as in the paper).
+    scale_band: float = 0.0
     scale_band_mm: tuple[float, float] = (20.0, 80.0)
-    # Not in AF-SfMLearner: with pose_source "two_view*", pull of the PoseNet toward the fitted classical pose.
+    # Not in AF-SfMLearner: with pose_source "two_view_drop", pull of the PoseNet toward the fitted pose.
     pose_fit: float = 1.0
-
-
-class FieldDecoder(nn.Module):
-    """Monodepth2-style skip decoder that outputs a dense field per scale (optical flow or a brightness
-    residual).
-
-    ``forward(features)`` with the 5 encoder maps -> ``{s: B,C,H/2^s,W/2^s}`` for ``s`` in ``scales``. The
-    output convs start with N(0, ``init_std``) weights and zero bias, so the field starts near zero (no flow,
-    no correction) as in AF-SfMLearner's position decoder; ``activation`` "tanh" bounds a brightness
-    residual.
-    """
-
-    num_ch_dec = (16, 32, 64, 128, 256)
-
-    def __init__(
-        self,
-        num_ch_enc: tuple[int, ...],
-        num_output_channels: int,
-        scales: tuple[int, ...] = (0, 1, 2, 3),
-        activation: Literal["none", "tanh"] = "none",
-        init_std: float = 1e-5,
-    ):
-        super().__init__()
-        if len(num_ch_enc) != 5:
-            raise ValueError(f"num_ch_enc must list 5 encoder stages, got {num_ch_enc}")
-        if not scales or any(s not in range(4) for s in scales):
-            raise ValueError(f"scales must be a non-empty subset of 0..3, got {scales}")
-        if activation not in ("none", "tanh"):
-            raise ValueError(f"activation must be 'none' or 'tanh', got {activation!r}")
-        self.scales = tuple(sorted(scales))
-        self.activation = activation
-        convs: dict[str, nn.Module] = {}
-        for i in range(4, -1, -1):
-            ch_in = num_ch_enc[-1] if i == 4 else self.num_ch_dec[i + 1]
-            convs[f"upconv_{i}_0"] = ConvBlock(ch_in, self.num_ch_dec[i])
-            ch_in = self.num_ch_dec[i] + (num_ch_enc[i - 1] if i > 0 else 0)
-            convs[f"upconv_{i}_1"] = ConvBlock(ch_in, self.num_ch_dec[i])
-        for s in self.scales:
-            head = Conv3x3(self.num_ch_dec[s], num_output_channels)
-            nn.init.normal_(head.conv.weight, std=init_std)
-            nn.init.zeros_(head.conv.bias)
-            convs[f"out_{s}"] = head
-        self.convs = nn.ModuleDict(convs)
-
-    def forward(self, features: list[torch.Tensor]) -> dict[int, torch.Tensor]:
-        if len(features) != 5:
-            raise ValueError(f"expected 5 encoder feature maps, got {len(features)}")
-        outputs: dict[int, torch.Tensor] = {}
-        x = features[-1]
-        for i in range(4, -1, -1):
-            x = F.interpolate(self.convs[f"upconv_{i}_0"](x), scale_factor=2, mode="nearest")
-            if i > 0:
-                x = torch.cat([x, features[i - 1]], dim=1)
-            x = self.convs[f"upconv_{i}_1"](x)
-            if i in self.scales:
-                out = self.convs[f"out_{i}"](x)
-                outputs[i] = torch.tanh(out) if self.activation == "tanh" else out
-        return outputs
-
-
-def _check_pair(a: torch.Tensor, b: torch.Tensor, names: str) -> None:
-    if a.ndim != 4 or a.shape[1] != 3 or a.shape != b.shape:
-        raise ValueError(f"{names} must both be B,3,H,W, got {tuple(a.shape)} and {tuple(b.shape)}")
-
-
-class FlowNet(nn.Module):
-    """Optical flow from two stacked frames (AF-SfMLearner's position encoder + decoder).
-
-    ``forward(reference, other)`` (``B,3,H,W`` each) -> ``{s: B,2,H/2^s,W/2^s}``: (dx, dy) displacements in
-    full-resolution pixels, reference pixel p <-> ``other`` pixel p + flow(p). Use :meth:`full_resolution`
-    for the fields upsampled to H,W.
-    """
-
-    def __init__(self, scales: tuple[int, ...] = (0, 1, 2, 3), pretrained_path: str | Path | None = None):
-        super().__init__()
-        self.encoder = ResNetEncoder(num_input_images=2, pretrained_path=pretrained_path)
-        self.decoder = FieldDecoder(self.encoder.num_ch_enc, 2, scales, activation="none", init_std=1e-5)
-
-    def forward(self, reference: torch.Tensor, other: torch.Tensor) -> dict[int, torch.Tensor]:
-        _check_pair(reference, other, "reference and other")
-        return self.decoder(self.encoder(torch.cat([reference, other], dim=1)))
-
-    @staticmethod
-    def full_resolution(fields: dict[int, torch.Tensor], size: tuple[int, int]) -> dict[int, torch.Tensor]:
-        """Bilinearly upsample every scale's field to ``size`` (values are already full-resolution pixels)."""
-        return {s: _upsample(f, size) for s, f in fields.items()}
-
-
-class AppearanceFlowNet(nn.Module):
-    """Appearance flow (AF-SfMLearner's transform network): a brightness residual in [-1, 1] per pixel.
-
-    ``forward(registered, target)`` (``B,3,H,W``: the source registered onto the target by optical flow, and
-    the target) -> ``{s: B,3,H/2^s,W/2^s}``, the correction that makes the target look lit like the source.
-    """
-
-    def __init__(self, scales: tuple[int, ...] = (0, 1, 2, 3), pretrained_path: str | Path | None = None):
-        super().__init__()
-        self.encoder = ResNetEncoder(num_input_images=2, pretrained_path=pretrained_path)
-        self.decoder = FieldDecoder(self.encoder.num_ch_enc, 3, scales, activation="tanh", init_std=1e-5)
-
-    def forward(self, registered: torch.Tensor, target: torch.Tensor) -> dict[int, torch.Tensor]:
-        _check_pair(registered, target, "registered and target")
-        return self.decoder(self.encoder(torch.cat([registered, target], dim=1)))
-
-
-def _upsample(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    if tuple(x.shape[-2:]) == tuple(size):
-        return x
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
 def _area(image: torch.Tensor, size: torch.Size) -> torch.Tensor:
     return image if image.shape[-2:] == size else F.interpolate(image, size=size, mode="area")
-
-
-def warp_with_flow(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
-    """Sample ``image`` ``B,C,H,W`` at p + flow(p) (``flow`` ``B,2,H,W`` in pixels): the image registered onto
-    the flow's reference frame. Bilinear, border padding, ``align_corners=True``."""
-    if (
-        flow.ndim != 4
-        or flow.shape[1] != 2
-        or flow.shape[0] != image.shape[0]
-        or flow.shape[-2:] != image.shape[-2:]
-    ):
-        raise ValueError(f"flow must be B,2,H,W matching image {tuple(image.shape)}, got {tuple(flow.shape)}")
-    H, W = image.shape[-2:]
-    pix = pixel_grid(H, W, device=flow.device, dtype=flow.dtype).unsqueeze(0) + flow.permute(0, 2, 3, 1)
-    grid = pixels_to_grid(pix, H, W).to(image.dtype)
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
-
-
-def flow_occlusion_mask(flow_backward: torch.Tensor, threshold: float = 0.95) -> torch.Tensor:
-    """Occlusion mask from forward splatting of the backward flow (AF-SfMLearner's ``occu_mask_backward``).
-
-    ``flow_backward`` ``B,2,H,W``: source pixel q lands at q + flow(q) in the target. Every source pixel
-    splats unit weight bilinearly onto its four target neighbours; a target pixel that collects more than
-    ``threshold`` is visible in the source. Returns ``B,1,H,W`` float (1 = unoccluded), without gradient.
-    """
-    if flow_backward.ndim != 4 or flow_backward.shape[1] != 2:
-        raise ValueError(f"flow_backward must be B,2,H,W, got {tuple(flow_backward.shape)}")
-    flow = flow_backward.detach()
-    B, _, H, W = flow.shape
-    pos = pixel_grid(H, W, device=flow.device, dtype=flow.dtype).unsqueeze(0) + flow.permute(0, 2, 3, 1)
-    x, y = pos[..., 0].reshape(B, -1), pos[..., 1].reshape(B, -1)
-    x0, y0 = torch.floor(x), torch.floor(y)
-    collected = flow.new_zeros(B, H * W)
-    for dx in (0.0, 1.0):
-        for dy in (0.0, 1.0):
-            xi, yi = x0 + dx, y0 + dy
-            weight = (1 - (x - xi).abs()) * (1 - (y - yi).abs())
-            inside = (xi >= 0) & (xi <= W - 1) & (yi >= 0) & (yi <= H - 1)
-            index = (yi.clamp(0, H - 1) * W + xi.clamp(0, W - 1)).long()
-            collected.scatter_add_(1, index, weight * inside.to(weight.dtype))
-    return (collected.view(B, 1, H, W) > threshold).to(flow.dtype)
-
-
-def field_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-    """Edge-aware first-order smoothness of a signed field ``B,C,h,w`` (flow), not mean-normalised; the image
-    ``B,3,H,W`` is area-resized to the field's size. Returns a scalar."""
-    if image.shape[-2:] != field.shape[-2:]:
-        image = F.interpolate(image, size=field.shape[-2:], mode="area")
-    grad_fx = (field[..., :, :-1] - field[..., :, 1:]).abs()
-    grad_fy = (field[..., :-1, :] - field[..., 1:, :]).abs()
-    grad_ix = (image[..., :, :-1] - image[..., :, 1:]).abs().mean(1, keepdim=True)
-    grad_iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, keepdim=True)
-    return (grad_fx * torch.exp(-grad_ix)).mean() + (grad_fy * torch.exp(-grad_iy)).mean()
-
-
-def appearance_smoothness(
-    residual: torch.Tensor, target: torch.Tensor, registered: torch.Tensor, mask: torch.Tensor
-) -> torch.Tensor:
-    """Smoothness of the brightness residual ``B,3,H,W``, relaxed where the target-registration difference has
-    edges (AF-SfMLearner's ``get_smooth_bright``), averaged over the unoccluded ``mask`` ``B,1,H,W``."""
-    diff = target - registered
-    grad_rx = (residual[..., :, :-1] - residual[..., :, 1:]).abs().mean(1, keepdim=True)
-    grad_ry = (residual[..., :-1, :] - residual[..., 1:, :]).abs().mean(1, keepdim=True)
-    grad_dx = (diff[..., :, :-1] - diff[..., :, 1:]).abs().mean(1, keepdim=True)
-    grad_dy = (diff[..., :-1, :] - diff[..., 1:, :]).abs().mean(1, keepdim=True)
-    mask_x, mask_y = mask[..., :, :-1], mask[..., :-1, :]
-    smooth_x = (grad_rx * torch.exp(-grad_dx) * mask_x).sum() / mask_x.sum().clamp(min=1.0)
-    smooth_y = (grad_ry * torch.exp(-grad_dy) * mask_y).sum() / mask_y.sum().clamp(min=1.0)
-    return smooth_x + smooth_y
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -305,16 +118,16 @@ class AFTeacher(nn.Module):
         pretrained_path: optional local torchvision ResNet-18 ``.pth`` for all four encoders.
         loss_weights: :class:`TeacherLossWeights`.
         occlusion_threshold: splatted weight above which a target pixel counts as unoccluded.
-        pose_source: "posenet" (AF-SfMLearner), "two_view" or "two_view_drop" (see the module docstring; the
-            depth stage then needs the ``prior`` of :meth:`teacher_losses`).
+        pose_source: "posenet" (AF-SfMLearner) or "two_view_drop" (see the module docstring; the depth stage
+            then needs the ``prior`` of :meth:`teacher_losses`).
     """
 
     def __init__(
         self,
         scales: tuple[int, ...] = (0, 1, 2, 3),
-        min_depth: float = 1.0,
-        max_depth: float = 300.0,
-        translation_scale: float = 100.0,
+        min_depth: float = defaults.MIN_DEPTH,
+        max_depth: float = defaults.MAX_DEPTH,
+        translation_scale: float = defaults.TRANSLATION_SCALE,
         pretrained_path: str | Path | None = None,
         loss_weights: TeacherLossWeights | None = None,
         occlusion_threshold: float = 0.95,
@@ -332,7 +145,9 @@ class AFTeacher(nn.Module):
         self.loss_weights = TeacherLossWeights() if loss_weights is None else loss_weights
         self.occlusion_threshold = float(occlusion_threshold)
         self.depth_encoder = ResNetEncoder(num_input_images=1, pretrained_path=pretrained_path)
-        self.depth_decoder = DepthDecoder(self.depth_encoder.num_ch_enc, scales=self.scales)
+        self.depth_decoder = SkipDecoder(
+            self.depth_encoder.num_ch_enc, scales=self.scales, activation="sigmoid", head_name="dispconv"
+        )
         # Start at a plausible endoscopic depth (40 mm) rather than sigmoid(0) ~ 2 * min_depth.
         init_disparity_bias(
             self.depth_decoder,
@@ -377,10 +192,11 @@ class AFTeacher(nn.Module):
         ``B,1,H,W`` (mm, from the disparity upsampled to H,W)."""
         self._check_image(image, "image")
         H, W = image.shape[-2:]
-        outputs = self.depth_decoder(self.depth_encoder(image))
+        disps, _ = self.depth_decoder(self.depth_encoder(image))
+        outputs: dict = {("disp", s): d for s, d in disps.items()}
         for s in self.scales:
             outputs[("depth", s)] = disp_to_depth(
-                _upsample(outputs[("disp", s)], (H, W)), self.min_depth, self.max_depth
+                upsample_to(outputs[("disp", s)], (H, W)), self.min_depth, self.max_depth
             )[1]
         return outputs
 
@@ -423,7 +239,7 @@ class AFTeacher(nn.Module):
         size = tuple(target.shape[-2:])
         native = self.flow_net(target, source)
         with torch.no_grad():  # the backward flow only feeds the (detached) occlusion mask
-            backward_flow = _upsample(self.flow_net(source, target)[self.scales[0]], size)
+            backward_flow = upsample_to(self.flow_net(source, target)[self.scales[0]], size)
         occlusion = flow_occlusion_mask(backward_flow, self.occlusion_threshold) * mask
         return native, FlowNet.full_resolution(native, size), occlusion
 
@@ -449,7 +265,7 @@ class AFTeacher(nn.Module):
             prior: the classical two-view poses of the sources, needed by the depth stage when
                 ``pose_source`` is not "posenet": ``pose_prior`` ``B,V,4,4`` (unit translation),
                 ``pose_prior_valid`` ``B,V``, ``pose_prior_points`` ``B,V,2,N,2`` and ``pose_prior_weights``
-                ``B,V,N`` (:class:`hybrid.data.samples.TripletDataset` with ``pose_prior=True``).
+                ``B,V,N`` (the batch keys of :mod:`learning.batch`).
         Returns: the weighted total (with graph) and a dict of the unweighted terms and "total" (floats).
         """
         self._check_image(target, "target")
@@ -505,7 +321,7 @@ class AFTeacher(nn.Module):
     @staticmethod
     def _refine(target: torch.Tensor, residual: torch.Tensor, occlusion: torch.Tensor) -> torch.Tensor:
         """Brightness-corrected target: the residual applies only where the target is unoccluded."""
-        return (target + _upsample(residual, tuple(target.shape[-2:])) * occlusion).clamp(0.0, 1.0)
+        return (target + upsample_to(residual, tuple(target.shape[-2:])) * occlusion).clamp(0.0, 1.0)
 
     def _flow_stage_losses(
         self, target: torch.Tensor, sources: torch.Tensor, mask: torch.Tensor
@@ -561,15 +377,14 @@ class AFTeacher(nn.Module):
                 registered = warp_with_flow(source, flows[self.scales[0]])
             src_from_tgt = self.pose_net.src_from_tgt(target, source, is_later[v])
             pair_weight = torch.ones_like(occlusion)
-            if use_prior:
+            if use_prior:  # trusted pairs warp with the fitted two-view pose, the others are left out
                 predicted.append(src_from_tgt)
                 src_from_tgt = torch.where(trusted[:, v, None, None], fitted[:, v], src_from_tgt)
-                if self.pose_source == "two_view_drop":
-                    pair_weight = trusted[:, v].to(occlusion.dtype).view(-1, 1, 1, 1).expand_as(occlusion)
+                pair_weight = trusted[:, v].to(occlusion.dtype).view(-1, 1, 1, 1).expand_as(occlusion)
             residuals = self.appearance_net(registered, target)
             for s in self.scales:
                 warped, _ = warp_image(source, outputs[("depth", s)], src_from_tgt, K)
-                residual = _upsample(residuals[s], tuple(target.shape[-2:]))
+                residual = upsample_to(residuals[s], tuple(target.shape[-2:]))
                 refined = self._refine(target, residual, occlusion)
                 reprojection = photometric_error(warped, refined)
                 # Monodepth2's auto-mask: drop pixels that the unwarped source already explains better

@@ -25,11 +25,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
 from geometry.two_view import fitted_priors, relative_pose
 from geometry.warp import warp_image
 from hybrid.config import make_config
 from hybrid.metrics import evaluate_depth
-from hybrid.synth import render_sequence
 from hybrid.train import build_teacher, load_sequences
 from learning.losses import min_reprojection_loss, scale_band_loss, smoothness_loss
 
@@ -38,8 +38,8 @@ MODES = ("supervised", "gt_pose", "two_view_gt_length", "two_view_fitted")
 
 def held_out(size: tuple[int, int]) -> list:
     return [
-        render_sequence(scene=("lumen", "surface")[i % 2], frames=20, size=size, seed=1000 + i)
-        for i in range(4)
+        render_sequence(scene=held_out_scene(i), frames=20, size=size, seed=seed)
+        for i, seed in enumerate(HELD_OUT_SEEDS)
     ]
 
 

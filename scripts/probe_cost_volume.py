@@ -1,11 +1,11 @@
 """Does a trained student use its cost volume, and how much depth contrast do student and teacher keep?
 
-On held-out synthetic sequences (seeds 1000-1003, as benchmarks/accuracy_synthetic.py) with the two previous
-frames as lookup frames, the student's depth is scored (Abs Rel, median scaling) with the cost volume built
-from (a) its PoseNet's poses, (b) the ground-truth poses scaled to its depth, (c) zeros. It also prints the
-learned plane range, how much the cost varies across planes per pixel (std / mean over the bins), the
-PoseNet's translations to t-1 and t-2 against the (scaled) truth, and the log-depth spread of the student's
-and the teacher's depth relative to the truth's on one lumen and one surface frame.
+On held-out synthetic sequences (``geometry.synthetic.HELD_OUT_SEEDS``, as benchmarks/accuracy_synthetic.py)
+with the two previous frames as lookup frames, the student's depth is scored (Abs Rel, median scaling) with
+the cost volume built from (a) its PoseNet's poses, (b) the ground-truth poses scaled to its depth, (c) zeros.
+It also prints the learned plane range, how much the cost varies across planes per pixel (std / mean over the
+bins), the PoseNet's translations to t-1 and t-2 against the (scaled) truth, and the log-depth spread of the
+student's and the teacher's depth relative to the truth's on one lumen and one surface frame.
 
     python scripts/probe_cost_volume.py STUDENT_CKPT [--teacher TEACHER_CKPT]
 """
@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
 from hybrid.metrics import evaluate_depth
 from hybrid.reconstruct import load_model
-from hybrid.synth import render_sequence
 from hybrid.train import load_teacher
 
 
@@ -47,9 +47,9 @@ def main() -> None:
         "zero cost volume": ([], []),
     }
     spread = []
-    for i in range(4):
-        scene = ("lumen", "surface")[i % 2]
-        seq = render_sequence(scene=scene, frames=20, size=size, seed=1000 + i)
+    for i, seed in enumerate(HELD_OUT_SEEDS):
+        scene = held_out_scene(i)
+        seq = render_sequence(scene=scene, frames=20, size=size, seed=seed)
         frames, K = _frames(seq), torch.from_numpy(seq.K).float()[None]
         for t in range(2, len(frames)):
             target, sources = frames[t : t + 1], torch.stack([frames[t - 1], frames[t - 2]])[None]

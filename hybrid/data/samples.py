@@ -1,17 +1,7 @@
 """Training samples: frames t-1, t, t+1 for the losses and lookup frames for the cost volume.
 
-Each sample is a dict of tensors (collated by the default ``torch.utils.data`` collate):
-
-- ``images``  ``F,3,H,W`` float [0, 1], the frames at ``offsets`` (``F``), target (offset 0) first, then
-  t-1, t+1, then further lookup frames t-2, ... when ``num_lookup > 1``. Losses use these.
-- ``images_aug`` the same frames after one colour jitter shared by the whole sample (Monodepth2); networks
-  see these.
-- ``loss_sources`` indices into ``images`` of the frames the losses warp from (t-1, t+1).
-- ``lookup`` ``V`` indices into ``images`` of the cost-volume frames (t-1, t-2, ...), ``lookup_valid`` ``V``
-  bool (False past the start of the sequence), ``static`` (ManyDepth: lookup replaced by the target with
-  an identity pose) and ``zero_cv`` (ManyDepth: cost volume zeroed).
-- ``K`` ``3,3`` in pixels of the images, ``mask`` ``1,H,W`` field of view, ``keypoints_xy`` ``N,2`` and
-  ``keypoints_valid`` ``N`` (DSO points of the un-augmented target), ``depth_gt`` ``1,H,W`` (0 = none).
+Each sample is a dict of tensors with the keys and shapes of :mod:`learning.batch` (without the leading
+``B``), collated by the default ``torch.utils.data`` collate.
 """
 
 from __future__ import annotations
@@ -21,8 +11,9 @@ import torch
 from torch.utils.data import Dataset
 
 from geometry.keypoints import select_keypoints
-from geometry.two_view import relative_pose
-from hybrid.data.sequence import Sequence, SequenceError
+from geometry.two_view import prior_tensors, relative_pose
+from hybrid.data.sequence import Sequence
+from hybrid.errors import SequenceError
 
 __all__ = ["TripletDataset", "color_jitter", "PRIOR_POINTS"]
 
@@ -134,16 +125,7 @@ class TripletDataset(Dataset):
                 mask=sample["mask"][0].numpy() > 0.5,
                 max_points=PRIOR_POINTS,
             )
-            n = len(est.points_a)
-            points = torch.zeros(2, PRIOR_POINTS, 2)
-            points[0, :n], points[1, :n] = torch.from_numpy(est.points_a), torch.from_numpy(est.points_b)
-            weights = (torch.arange(PRIOR_POINTS) < n).float()
-            self._prior_cache[key] = (
-                torch.from_numpy(est.b_from_a).float(),
-                bool(est.ok and j != t),
-                points,
-                weights,
-            )
+            self._prior_cache[key] = prior_tensors(est, PRIOR_POINTS, trusted=j != t)
         return self._prior_cache[key]
 
     def frame_step(self, i: int, t: int, length: int) -> int:
@@ -195,8 +177,12 @@ class TripletDataset(Dataset):
             sample["pose_prior_valid"] = torch.tensor([p[1] for p in priors])
             sample["pose_prior_points"] = torch.stack([p[2] for p in priors])
             sample["pose_prior_weights"] = torch.stack([p[3] for p in priors])
+        # Always present, so that samples of sequences with and without depth collate into one batch.
+        depth = np.zeros((self.height, self.width), np.float32)
         if seq.has_depth:
-            sample["depth_gt"] = torch.from_numpy(np.nan_to_num(seq.depth(t)).astype(np.float32))[None]
+            depth = np.nan_to_num(seq.depth(t), nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+        sample["depth_gt"] = torch.from_numpy(depth)[None]
+        sample["depth_gt_valid"] = sample["depth_gt"] > 0
         if self.num_keypoints:
             kp, kv = select_keypoints(images[:1], self.num_keypoints, seed=i, mask=mask[None])
             sample["keypoints_xy"], sample["keypoints_valid"] = kp[0], kv[0]

@@ -24,7 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from geometry.camera import quaternion_to_matrix
-from hybrid.data.sequence import IMAGE_SUFFIXES, Sequence, SequenceError, _checked_mask, _common_image_size
+from hybrid.data.files import IMAGE_SUFFIXES, checked_mask, common_image_size
+from hybrid.data.sequence import Sequence
+from hybrid.errors import SequenceError
 
 __all__ = ["SinusReconstruction", "SparseObservations", "is_sinus_folder", "read_sinus"]
 
@@ -117,11 +119,11 @@ def read_sinus(path: str | os.PathLike) -> SinusReconstruction:
     points = _read_ascii_ply_vertices(root / "structure.ply")
     visibility = _read_view_indexes_per_point(root / "view_indexes_per_point", frame_ids, len(points))
 
-    size = _common_image_size(images)
+    size = common_image_size(images)
     mask = None
     for name in ("undistorted_mask.bmp", "undistorted_mask.png", "undistorted_mask.jpg"):
         if (root / name).is_file():
-            mask = _checked_mask(root / name, size)
+            mask = checked_mask(root / name, size)
             break
     seq = Sequence(
         images=images,

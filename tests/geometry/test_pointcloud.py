@@ -1,7 +1,5 @@
 """Point clouds: back-projection onto a known plane, voxel averaging by hand, PLY files, cloud errors."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -14,8 +12,6 @@ from geometry.pointcloud import (
     voxel_downsample,
     write_ply,
 )
-
-SINUS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "sinus-liu-seg13"
 
 K = np.array([[100.0, 0.0, 15.5], [0.0, 110.0, 11.5], [0.0, 0.0, 1.0]])
 
@@ -148,9 +144,8 @@ def test_read_ply_rejects_non_ply(tmp_path):
         read_ply(tmp_path / "x.ply")
 
 
-@pytest.mark.skipif(not (SINUS / "structure.ply").exists(), reason="sinus sequence not present")
-def test_read_sinus_structure_ply():
-    pts, cols = read_ply(SINUS / "structure.ply")
+def test_read_sinus_structure_ply(sinus_dir):
+    pts, cols = read_ply(sinus_dir / "structure.ply")
     assert pts.shape == (570, 3) and cols is None
     assert pts[0] == pytest.approx([-0.51611453, 0.59833932, 1.7286849])
 

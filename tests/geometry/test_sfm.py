@@ -7,13 +7,12 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from geometry.sfm import SfmError, read_colmap_model, run_colmap, write_colmap_model
+from geometry.synthetic import render_sequence
 from geometry.trajectory import absolute_trajectory_error, path_length
 
 
 @pytest.fixture(scope="module")
 def strong_surface_sequence():
-    from hybrid.synth import render_sequence  # the renderer's in-memory entry point
-
     return render_sequence(scene="surface", frames=20, size=(320, 256), seed=0, texture="strong")
 
 

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from geometry.camera import pixel_grid
+from geometry.synthetic import render_sequence
 from geometry.trajectory import rotation_angle
 from geometry.two_view import fit_translation_length, fitted_priors, relative_pose
-from hybrid.synth import render_sequence
 
 
 def _angles(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:

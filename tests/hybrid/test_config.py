@@ -2,33 +2,154 @@ import tomllib
 
 import pytest
 
-from hybrid.config import ConfigError, config_from_dict, make_config, to_toml
+from hybrid.config import ABLATIONS, ConfigError, config_from_dict, config_to_dict, make_config, to_toml
+from hybrid.models import build_student, build_teacher, loss_weights
+from learning.depth_net import DepthNet
+from learning.losses import LossWeights
+from learning.model import ModelSettings
+from learning.teacher import AFTeacher, TeacherLossWeights
+
+# The paper's training setting (Sec. 4.2, Eq. 14) and the choices DESIGN.md makes where it is silent, key by
+# key: the `paper` preset must run the paper's method and nothing else.
+PAPER = {
+    "preset": "paper",
+    "seed": 0,
+    "model": {
+        "num_bins": 96,
+        "bin_spacing": "linear",
+        "d_min_init": 10.0,
+        "d_max_init": 150.0,
+        "min_depth": 0.5,
+        "max_depth": 300.0,
+        "range_momentum": 0.99,  # Sec. 3.2
+        "pretrained_path": "",  # the paper used ImageNet weights; none can be downloaded here (README)
+        "cost_volume": True,
+        "patch": "learnable",
+        "num_keypoints": 1024,
+        "patch_stride": 2,
+        "correlation_window": 9,
+        "cost_volume_chunk": 0,
+        "translation_scale": 100.0,
+        "pose_init": "random",
+    },
+    "loss": {
+        "patch": 1.0,  # lambda_1 .. lambda_4 of Eq. 14
+        "cross_teaching": 0.02,
+        "self_teaching": 0.002,
+        "smoothness": 1e-4,
+        "scale_band": 0.0,  # not the paper's: off
+        "scale_band_mm": [20.0, 80.0],
+        "pose_prior": 0.0,  # not the paper's: off
+        "pose_prior_in_photometric": False,
+    },
+    "data": {
+        "width": 320,  # input 320x256
+        "height": 256,
+        "num_lookup": 1,  # two frames in the cost volume during training
+        "static_prob": 0.25,  # ManyDepth's static-camera and start-of-sequence augmentations
+        "zero_cv_prob": 0.25,
+        "color_aug": True,
+        "frame_step_max": 1,
+        "synth_frames": 40,
+        "synth_sequences": 4,
+    },
+    "optim": {
+        "lr": 1e-4,  # Adam (0.9, 0.99), batch 12, 20 epochs, lr 1e-4 x0.1 after 10
+        "betas": [0.9, 0.99],
+        "weight_decay": 0.0,
+        "batch_size": 12,
+        "epochs": 20,
+        "max_steps": 0,
+        "lr_step_epochs": 10,
+        "lr_gamma": 0.1,
+        "grad_clip": 0.0,
+    },
+    "teacher": {  # AF-SfMLearner's own schedule and weights
+        "flow_epochs": 10,
+        "depth_epochs": 20,
+        "flow_max_steps": 0,
+        "depth_max_steps": 0,
+        "lr": 1e-4,
+        "batch_size": 12,
+        "frame_step_max": 1,
+        "flow_smoothness": 1e-3,
+        "transform_constraint": 0.01,
+        "transform_smoothness": 0.01,
+        "disparity_smoothness": 1e-4,
+        "scale_band": 0.0,
+        "pose_source": "posenet",
+        "pose_fit": 1.0,
+    },
+    "log_every": 50,
+    "checkpoint_every": 1000,
+    "keep_last": 3,
+}
 
 
-def test_presets_and_paper_values():
+def test_the_paper_preset_is_the_paper_key_by_key():
+    assert config_to_dict(make_config("paper")) == PAPER
+
+
+def test_config_defaults_are_the_constructors_defaults():
+    """One set of defaults: a default config builds exactly the networks' own default settings."""
     cfg = make_config("paper")
-    assert (cfg.data.width, cfg.data.height, cfg.optim.batch_size, cfg.optim.epochs) == (320, 256, 12, 20)
-    assert cfg.optim.betas == (0.9, 0.99) and cfg.optim.lr == 1e-4 and cfg.optim.lr_step_epochs == 10
-    assert (cfg.loss.patch, cfg.loss.cross_teaching, cfg.loss.self_teaching, cfg.loss.smoothness) == (
-        1.0,
-        0.02,
-        0.002,
-        1e-4,
+    student = build_student(cfg)
+    assert student.settings == ModelSettings()
+    net = DepthNet()
+    assert (net.min_depth, net.max_depth, net.num_bins) == (cfg.model.min_depth, cfg.model.max_depth, 96)
+    r = net.cost_volume.depth_range
+    assert (float(r.d_min), float(r.d_max)) == (cfg.model.d_min_init, cfg.model.d_max_init)
+    teacher = AFTeacher()
+    built = build_teacher(cfg)
+    assert built.loss_weights == teacher.loss_weights == TeacherLossWeights()
+    assert (teacher.min_depth, teacher.max_depth) == (built.min_depth, built.max_depth)
+    assert loss_weights(cfg) == LossWeights()
+
+
+def test_cpu_and_smoke_presets_differ_from_the_paper_only_where_said():
+    cpu, smoke = make_config("cpu"), make_config("smoke")
+    assert smoke.data.width < cpu.data.width < PAPER["data"]["width"]
+    assert cpu.loss.scale_band == cpu.teacher.scale_band == 0.1 and cpu.teacher.pose_source == "two_view_drop"
+    assert (
+        cpu.loss.pose_prior == 1.0 and cpu.loss.pose_prior_in_photometric and cpu.loss.cross_teaching == 0.5
     )
-    assert make_config("smoke").data.width < make_config("cpu").data.width <= cfg.data.width
+
+
+@pytest.mark.parametrize("row", sorted(ABLATIONS))
+def test_ablation_rows_build_the_models_of_paper_tables_3_and_5(row):
+    cfg = make_config("smoke", overrides=list(ABLATIONS[row]))
+    model, weights = build_student(cfg), loss_weights(cfg)
+    components = {
+        "CV": model.settings.cost_volume,
+        "LPM": model.settings.patch == "learnable",
+        "CT": weights.cross_teaching > 0,
+        "ST": weights.self_teaching > 0,
+    }
+    expected = {  # paper Table 3: the components of rows 1..5; Table 5 "PM": the fixed pattern
+        "table3-1": (False, False, False, False),
+        "table3-2": (True, False, False, False),
+        "table3-3": (True, True, False, False),
+        "table3-4": (True, True, True, False),
+        "table3-5": (True, True, True, True),
+        "table5-pm": (True, False, True, True),
+    }[row]
+    assert tuple(components.values()) == expected
+    assert model.settings.patch == {"table3-1": "pixel", "table3-2": "pixel", "table5-pm": "fixed"}.get(
+        row, "learnable"
+    )
 
 
 def test_file_overlay_then_overrides(tmp_path):
     path = tmp_path / "run.toml"
-    path.write_text("[loss]\nsmoothness = 0.001\n[ablation]\nself_teaching = false\n")
-    cfg = make_config("cpu", path, ["optim.lr=3e-4", "ablation.patch=fixed", "optim.betas=(0.8, 0.9)"])
-    assert cfg.loss.smoothness == 0.001 and not cfg.ablation.self_teaching
-    assert cfg.optim.lr == 3e-4 and cfg.ablation.patch == "fixed" and cfg.optim.betas == (0.8, 0.9)
+    path.write_text("[loss]\nsmoothness = 0.001\nself_teaching = 0\n")
+    cfg = make_config("cpu", path, ["optim.lr=3e-4", "model.patch=fixed", "optim.betas=(0.8, 0.9)"])
+    assert cfg.loss.smoothness == 0.001 and cfg.loss.self_teaching == 0
+    assert cfg.optim.lr == 3e-4 and cfg.model.patch == "fixed" and cfg.optim.betas == (0.8, 0.9)
     assert cfg.data.width == make_config("cpu").data.width  # untouched keys keep the preset
 
 
 def test_toml_round_trip():
-    cfg = make_config("smoke", overrides=["model.pretrained_path=/x/y.pth", "ablation.cost_volume=false"])
+    cfg = make_config("smoke", overrides=["model.pretrained_path=/x/y.pth", "model.cost_volume=false"])
     again = config_from_dict(tomllib.loads(to_toml(cfg)))
     assert again == cfg
 
@@ -38,7 +159,10 @@ def test_toml_round_trip():
     [
         ("loss.nonsense=1", "no such config key"),
         ("optim.batch_size=two", "expected an integer"),
-        ("ablation.patch=best", "ablation.patch"),
+        ("model.patch=best", "model.patch"),
+        ("loss.cross_teaching=-1", ">= 0"),
+        ("teacher.pose_source=two_view", "teacher.pose_source"),
+        ("loss.pose_prior_in_photometric=true", "needs loss.pose_prior"),
         ("data.width=100", "multiples of 32"),
         ("lossweights", "key=value"),
         ("data.frame_step_max=0", "frame_step_max"),

@@ -12,20 +12,21 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from geometry.camera import read_tum, write_tum
-from geometry.sfm import read_colmap_model
+from geometry.sfm import SfmError, read_colmap_model
 from geometry.trajectory import Sim3, absolute_trajectory_error, relative_pose_error, snippet_ate
 from hybrid import evaluate as ev
 from hybrid import reconstruct as rc
 from hybrid.checkpoint import save_checkpoint
 from hybrid.config import config_to_dict, make_config
-from hybrid.data.sequence import read_sequence
-from hybrid.metrics import evaluate_depth
-from hybrid.synth import generate_sequence
-from hybrid.train import build_student
+from hybrid.data.readers import read_sequence
+from hybrid.data.synthetic import generate_sequence
+from hybrid.evaluation import colmap as colmap_check_module
+from hybrid.evaluation.depth import evaluate_depth
+from hybrid.models import build_student
+from hybrid.reconstruction.report import INFO_NAME
 
 N, W, H = 10, 128, 96
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-SINUS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "sinus-liu-seg13"
 
 
 def _checkpoint(path: Path) -> Path:
@@ -170,11 +171,9 @@ def test_a_colmap_failure_is_recorded_and_keeps_the_network_results(evaluated, t
     shutil.copytree(out, copy)
 
     def fails(*args, **kwargs):
-        raise ev.SfmError(
-            "COLMAP registered no frame: 10 images, 12 SIFT features per image; too few features"
-        )
+        raise SfmError("COLMAP registered no frame: 10 images, 12 SIFT features per image; too few features")
 
-    monkeypatch.setattr(ev, "run_colmap", fails)
+    monkeypatch.setattr(colmap_check_module, "run_colmap", fails)
     assert ev.main([str(copy), "--gt", str(seq), "--colmap", "--frames", "", "--quiet"]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and "COLMAP registered no frame" in err[0]
@@ -202,7 +201,7 @@ def test_colmap_on_a_textured_scene_agrees_with_the_ground_truth(tmp_path):
     assert c["vs_gt"]["relative"] < 0.02  # COLMAP's trajectory is within 2% of the path length
     assert c["depth_agreement"]["n_frames"] >= 10
     # the network-vs-COLMAP ATE is the direct computation against the saved COLMAP model
-    info = json.loads((out / rc.INFO_NAME).read_text())
+    info = json.loads((out / INFO_NAME).read_text())
     colmap = read_colmap_model(out / "colmap", info["frame_names"])
     T = read_tum(out / "poses.txt")[1]
     assert c["network_vs_colmap"]["refined"]["rmse"] == pytest.approx(
@@ -211,17 +210,16 @@ def test_colmap_on_a_textured_scene_agrees_with_the_ground_truth(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not SINUS.is_dir(), reason=f"{SINUS} not present")
-def test_sinus_sequence_end_to_end_with_sfm_ground_truth(tmp_path, capsys):
+def test_sinus_sequence_end_to_end_with_sfm_ground_truth(tmp_path, capsys, sinus_dir):
     out = _reconstruct(
-        SINUS, _checkpoint(tmp_path / "s.pt"), tmp_path / "rec", "--max-frames", "12", "--size", "128x96"
+        sinus_dir, _checkpoint(tmp_path / "s.pt"), tmp_path / "rec", "--max-frames", "12", "--size", "128x96"
     )
     assert np.load(out / "depth" / "000000.npy").shape == (1080, 1920)
     code = ev.main(
         [
             str(out),
             "--gt",
-            str(SINUS),
+            str(sinus_dir),
             "--colmap",
             "--frames",
             "1,2,20",

@@ -6,17 +6,17 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hybrid.metrics import (
+from geometry.camera import resize_depth as resize_prediction
+from hybrid.evaluation.depth import (
     DEPTH_METRIC_KEYS,
     compute_depth_errors,
     evaluate_depth,
-    format_table,
     frame_depth_metrics,
     mean_ci95,
-    resize_prediction,
     sample_depth,
     sparse_depth_agreement,
 )
+from hybrid.evaluation.tables import format_table
 
 
 def test_compute_depth_errors_by_hand():

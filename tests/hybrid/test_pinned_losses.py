@@ -37,8 +37,6 @@ RUNS = {
         "--set",
         "loss.pose_prior_in_photometric=true",
         "--set",
-        "loss.pose_prior_length=fitted",
-        "--set",
         "loss.cross_teaching=0.5",
         "--set",
         "model.pose_init=teacher",

@@ -13,15 +13,21 @@ import torch
 from torch import nn
 
 from geometry.camera import read_tum
-from geometry.pointcloud import read_ply
+from geometry.pointcloud import fuse_depth_maps, read_ply
 from geometry.sfm import read_colmap_model
 from geometry.trajectory import absolute_trajectory_error
+from hybrid import models
 from hybrid import reconstruct as rc
 from hybrid.checkpoint import save_checkpoint
 from hybrid.config import config_to_dict, make_config
-from hybrid.data.sequence import Sequence, read_sequence
-from hybrid.synth import generate_sequence
-from hybrid.train import build_student
+from hybrid.data.readers import read_sequence
+from hybrid.data.sequence import Sequence
+from hybrid.data.synthetic import generate_sequence
+from hybrid.models import build_student, load_student, student_from_record
+from hybrid.reconstruction import pipeline
+from hybrid.reconstruction.frames import plan_frames
+from hybrid.reconstruction.report import INFO_NAME
+from hybrid.reconstruction.streaming import SequenceInference, refine_trajectory, run_inference
 
 N, W, H = 10, 128, 96
 
@@ -48,7 +54,7 @@ def recon(data):
     root, seq, ckpt = data
     out = root / "out"
     assert rc.main([str(seq), "--checkpoint", str(ckpt), "--out", str(out), "--quiet"]) == 0
-    return out, json.loads((out / rc.INFO_NAME).read_text())
+    return out, json.loads((out / INFO_NAME).read_text())
 
 
 def _no_leftovers(parent: Path, name: str) -> None:
@@ -81,8 +87,13 @@ def test_every_output_is_written_and_consistent(data, recon):
     points, colours = read_ply(out / "cloud.ply")
     assert len(points) == info["cloud"]["num_points"] > 1000 and colours is not None
     cs = info["cloud"]
-    ref, _ = rc.fuse_cloud(
-        lambda i: np.load(depths[i]), seq.image, seq.K, poses, None, cs["stride"], cs["voxel_size"]
+    ref, _ = fuse_depth_maps(
+        lambda i: np.load(depths[i]),
+        seq.K,
+        poses,
+        seq.image,
+        stride=cs["stride"],
+        voxel_size=cs["voxel_size"],
     )
     assert np.allclose(np.sort(points, 0), np.sort(ref, 0), atol=1e-3 * cs["voxel_size"] + 1e-4)
     # ... so a pixel of frame 0 back-projected by hand lies within one voxel of the cloud
@@ -97,14 +108,9 @@ def test_every_output_is_written_and_consistent(data, recon):
     assert len(model.points) == len(points)
 
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64") >= 2 and "ATE RMSE" in html
-    # ATE before and after refinement, as recomputed here
-    ate = info["trajectory_vs_gt"]["ate"]
-    assert set(ate) == {"unrefined", "refined"}
-    for name, T in (("unrefined", unrefined), ("refined", poses)):
-        assert ate[name]["rmse"] == pytest.approx(
-            absolute_trajectory_error(T, seq.world_from_camera)["rmse"], rel=1e-6
-        )
+    assert html.count("data:image/png;base64") >= 2
+    # Reconstruction does not evaluate: comparing with the sequence's poses is hybrid.evaluate's job.
+    assert "trajectory_vs_gt" not in info and "ATE RMSE" not in html
     assert info["fps"]["total"] > 0 and info["num_sources"] == 2 and info["refine"] is True
     assert info["network_size"] == [64, 64] and info["input_size"] == [W, H]
 
@@ -113,8 +119,8 @@ def test_depth_is_the_networks_prediction_mapped_back(data, recon):
     """Frame 0 has no source frame: its depth is the single-frame forward pass, resized as inverse depth."""
     _, seq_dir, ckpt = data
     out, info = recon
-    loaded = rc.load_model(ckpt)
-    plan = rc.plan_frames(read_sequence(seq_dir), 64, 64)
+    loaded = load_student(ckpt)
+    plan = plan_frames(read_sequence(seq_dir), 64, 64)
     image = torch.from_numpy(plan.network_image(0)).permute(2, 0, 1)[None].float() / 255
     K = torch.tensor(plan.K_net, dtype=torch.float32)[None]
     with torch.no_grad():
@@ -132,7 +138,7 @@ def test_frame_plan_crops_to_the_mask_and_maps_depth_back():
     ys, xs = np.nonzero(mask)
     K = np.array([[50.0, 0, 29.5], [0, 50.0, 19.5], [0, 0, 1]])
     images = np.random.default_rng(0).integers(0, 255, (2, h, w, 3), dtype=np.uint8)
-    plan = rc.plan_frames(Sequence(images=images, K=K, mask=mask), 32, 32)
+    plan = plan_frames(Sequence(images=images, K=K, mask=mask), 32, 32)
     x0, y0, cw, ch = plan.crop
     assert (x0, y0, x0 + cw - 1, y0 + ch - 1) == (xs.min(), ys.min(), xs.max(), ys.max())
     assert plan.network_image(0).shape == (32, 32, 3)
@@ -174,13 +180,13 @@ class _OraclePoseNet(nn.Module):
 
 def _oracle_run(ckpt, plan, seq, noise_seed):
     frames = [torch.from_numpy(plan.network_image(i)).permute(2, 0, 1)[None].float() / 255 for i in range(N)]
-    model = rc.load_model(ckpt).model
+    model = load_student(ckpt).model
     model.pose_net = _OraclePoseNet(frames, seq.world_from_camera, noise_seed)
-    inference = rc.SequenceInference(model, plan.K_net, num_sources=2)
+    inference = SequenceInference(model, plan.K_net, num_sources=2)
     for i in range(N):
         inference.push(plan.network_image(i))
     unrefined = np.stack(inference.poses)
-    return inference, unrefined, rc.refine_trajectory(inference.edges, unrefined)
+    return inference, unrefined, refine_trajectory(inference.edges, unrefined)
 
 
 def test_refinement_with_skip_edges_lowers_the_ate_of_noisy_odometry(data):
@@ -188,7 +194,7 @@ def test_refinement_with_skip_edges_lowers_the_ate_of_noisy_odometry(data):
     trajectory (a skip edge taken the wrong way round would pull it away), noisy ones drift less."""
     _, seq_dir, ckpt = data
     seq = read_sequence(seq_dir)
-    plan = rc.plan_frames(seq, 64, 64)
+    plan = plan_frames(seq, 64, 64)
     gt = seq.world_from_camera
     inference, unrefined, refined = _oracle_run(ckpt, plan, seq, None)
     assert set(inference.edges) == {(t, t + d) for d in (1, 2, 4) for t in range(N - d)}
@@ -219,7 +225,7 @@ def test_video_input_writes_beside_the_video(data, tmp_path):
 
 def test_without_weights_a_fresh_model_runs_with_a_loud_warning(data, tmp_path, monkeypatch, caplog):
     _, seq_dir, _ = data
-    monkeypatch.setattr(rc, "DEFAULT_WEIGHTS", tmp_path / "weights" / "default.pt")
+    monkeypatch.setattr(models, "default_weights_path", lambda: tmp_path / "weights" / "default.pt")
     out = tmp_path / "out"
     args = [
         str(seq_dir),
@@ -236,12 +242,12 @@ def test_without_weights_a_fresh_model_runs_with_a_loud_warning(data, tmp_path, 
     assert rc.main(args) == 0
     assert "MEANINGLESS" in caplog.text
     assert "MEANINGLESS" in (out / "report.html").read_text()
-    info = json.loads((out / rc.INFO_NAME).read_text())
+    info = json.loads((out / INFO_NAME).read_text())
     assert info["model"]["source"] == "untrained" and info["num_frames"] == 3
     # hybrid.evaluate rebuilds the very same untrained weights from reconstruction.json
-    rebuilt = rc.model_for_info(info)
-    plan = rc.plan_frames(read_sequence(seq_dir), 64, 64)
-    _, first = next(rc.run_inference(rebuilt.model, plan, 1, skip_deltas=(), progress=False))
+    rebuilt = student_from_record(info["model"])
+    plan = plan_frames(read_sequence(seq_dir), 64, 64)
+    _, first = next(run_inference(rebuilt.model, plan, 1, skip_deltas=(), progress=False))
     assert np.array_equal(first["depth_full"], np.load(out / "depth" / "000000.npy"))
 
 
@@ -292,7 +298,7 @@ def test_a_failure_while_writing_leaves_no_output(data, tmp_path, monkeypatch):
     def broken(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(rc, "write_colmap_model", broken)
+    monkeypatch.setattr(pipeline, "write_colmap_model", broken)
     with pytest.raises(OSError, match="disk full"):
         rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--out", str(tmp_path / "result"), "--quiet"])
     _no_leftovers(tmp_path, "result")
@@ -322,7 +328,7 @@ def test_estimate_intrinsics_by_colmap_self_calibration(tmp_path):
         rc.main([str(bare), "--checkpoint", str(ckpt), "--estimate-intrinsics", "--out", str(out), "--quiet"])
         == 0
     )
-    info = json.loads((out / rc.INFO_NAME).read_text())
+    info = json.loads((out / INFO_NAME).read_text())
     K_true = np.loadtxt(seq_dir / "intrinsics.txt")
     K = np.array(info["K_full"])
     assert info["intrinsics"]["source"].startswith("ESTIMATED") and info["intrinsics"]["registered"] >= 12

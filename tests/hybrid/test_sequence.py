@@ -10,15 +10,11 @@ import numpy as np
 import pytest
 
 from geometry.camera import quaternion_to_matrix, scale_intrinsics
-from hybrid.data.sequence import (
-    Sequence,
-    SequenceError,
-    SequenceWriter,
-    exit_on_sequence_error,
-    read_intrinsics,
-    read_sequence,
-    write_sequence,
-)
+from hybrid.cli import run_command
+from hybrid.data.readers import read_intrinsics, read_sequence
+from hybrid.data.sequence import Sequence
+from hybrid.data.writer import SequenceWriter, write_sequence
+from hybrid.errors import SequenceError
 
 H, W, N = 24, 32, 4
 K = np.array([[40.25, 0.0, 15.3], [0.0, 41.5, 11.7], [0.0, 0.0, 1.0]])
@@ -246,12 +242,10 @@ def test_read_intrinsics_accepts_comments(tmp_path):
     np.testing.assert_array_equal(read_intrinsics(p), [[40, 0, 15], [0, 41, 11], [0, 0, 1]])
 
 
-def test_exit_on_sequence_error(capsys, tmp_path):
-    with pytest.raises(SystemExit) as info:
-        with exit_on_sequence_error():
-            read_sequence(tmp_path / "missing")
-    assert info.value.code == 2
-    assert "missing" in capsys.readouterr().err
+def test_a_sequence_error_in_a_command_is_one_line_and_exit_2(capsys, tmp_path):
+    assert run_command(lambda: read_sequence(tmp_path / "missing")) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "missing" in err and err.count("\n") == 1
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 from geometry.camera import matrix_to_quaternion, quaternion_to_matrix
-from hybrid.data.sequence import SequenceError, read_sequence
+from hybrid.data.readers import read_sequence
 from hybrid.data.sinus import is_sinus_folder, read_sinus
-
-SINUS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "sinus-liu-seg13"
+from hybrid.errors import SequenceError
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -147,10 +146,8 @@ def test_tiny_folder_errors(tiny, case):
 # The real sequence
 # ----------------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def sinus():
-    if not SINUS.is_dir():
-        pytest.skip(f"{SINUS} is not present")
-    return read_sinus(SINUS)
+def sinus(sinus_dir):
+    return read_sinus(sinus_dir)
 
 
 def _inside(seq, obs) -> np.ndarray:
@@ -162,7 +159,7 @@ def _inside(seq, obs) -> np.ndarray:
     return ok
 
 
-def test_sinus_frames_and_intrinsics(sinus):
+def test_sinus_frames_and_intrinsics(sinus, sinus_dir):
     seq = sinus.sequence
     assert len(seq) == 35 and seq.size == (1080, 1920) and seq.units == "sfm"
     np.testing.assert_array_equal(sinus.frame_ids, np.arange(4584, 4619))
@@ -170,7 +167,7 @@ def test_sinus_frames_and_intrinsics(sinus):
     image = seq.image(0)
     assert image.shape == (1080, 1920, 3) and image.dtype == np.uint8
     assert image[..., 0].mean() > image[..., 1].mean()  # pink-red tissue: RGB order is right
-    fx, fy, cx, cy = (float(v) for v in (SINUS / "camera_intrinsics_per_view").read_text().split())
+    fx, fy, cx, cy = (float(v) for v in (sinus_dir / "camera_intrinsics_per_view").read_text().split())
     np.testing.assert_array_equal(seq.K, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
     assert 0.38 < seq.mask.mean() < 0.40  # README: about 39% of pixels
     assert not seq.mask[0, 0] and seq.mask[540, 960]
@@ -181,7 +178,7 @@ def test_sinus_frames_and_intrinsics(sinus):
     np.testing.assert_allclose(
         small.K, [[fx * s, 0, (cx + 0.5) * s - 0.5], [0, fy * s, (cy + 0.5) * s - 0.5], [0, 0, 1]]
     )
-    assert read_sequence(SINUS).size == (1080, 1920)
+    assert read_sequence(sinus_dir).size == (1080, 1920)
 
 
 def test_sinus_sfm_points_project_into_the_view(sinus):

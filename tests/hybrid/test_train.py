@@ -14,7 +14,9 @@ import torch
 from hybrid.checkpoint import load_checkpoint
 from hybrid.config import make_config
 from hybrid.data.samples import TripletDataset
-from hybrid.train import build_student, load_sequences, main
+from hybrid.data.sources import load_sequences
+from hybrid.models import build_student
+from hybrid.train import main
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
@@ -108,7 +110,6 @@ def test_two_view_pose_options_train_end_to_end(tmp_path):
         "data.frame_step_max=2",
         "loss.pose_prior=1.0",
         "loss.pose_prior_in_photometric=true",
-        "loss.pose_prior_length=fitted",
     ]
     res = _run(
         ["--preset", "smoke", "--data", "synthetic", "--out", str(out)]
@@ -128,7 +129,7 @@ def _poses(model, batch):
 
 def _inputs(model, batch):
     poses = _poses(model, batch)
-    sources, src_from_tgt, valid, zero = model._cost_volume_inputs(batch, batch["images"], poses)
+    sources, src_from_tgt, valid, zero = model.cost_volume_inputs(batch, batch["images"], poses)
     return batch["images"][:, 0], sources, src_from_tgt, batch["K"], valid, zero
 
 
@@ -142,7 +143,7 @@ def test_resume_continues_exactly(tmp_path):
         "--stage",
         "student",
         "--set",
-        "ablation.cross_teaching=false",
+        "loss.cross_teaching=0",
         "--set",
         "log_every=1",
         "--set",
@@ -181,7 +182,7 @@ def test_torchrun_two_processes_hold_the_same_weights(tmp_path):
         "--stage",
         "student",
         "--set",
-        "ablation.cross_teaching=false",
+        "loss.cross_teaching=0",
         "--set",
         "optim.max_steps=3",
         "--out",
@@ -205,7 +206,7 @@ def test_bad_inputs_fail_clearly(tmp_path, capsys):
                 "--data",
                 "synthetic",
                 "--set",
-                "ablation.cross_teaching=false",
+                "loss.cross_teaching=0",
                 "--set",
                 "model.pose_init=teacher",
             ],
@@ -258,7 +259,7 @@ def test_checkpoint_of_another_model_is_refused(tmp_path, capsys):
             "student",
             "--resume",
             "--set",
-            "ablation.cross_teaching=false",
+            "loss.cross_teaching=0",
         ]
     )
     assert code == 2 and "do not fit this model" in capsys.readouterr().err

@@ -7,7 +7,8 @@ import torch
 import torch.nn.functional as F
 
 from learning.cost_volume import lowest_cost_depth
-from learning.depth_net import DepthDecoder, DepthNet, FeatureExtractor, disp_to_depth, feature_intrinsics
+from learning.depth_net import DepthNet, FeatureExtractor, disp_to_depth, feature_intrinsics
+from learning.layers import SkipDecoder
 from learning.resnet import resnet18
 
 torch.set_num_threads(1)
@@ -248,12 +249,16 @@ def test_decoder_and_extractor_standalone():
     fe = FeatureExtractor().eval()
     half, quarter = fe(torch.rand(2, 3, 64, 96))
     assert half.shape == (2, 64, 32, 48) and quarter.shape == (2, 64, 16, 24)
-    dec = DepthDecoder(scales=(0, 2))
+    dec = SkipDecoder(scales=(0, 2))
     feats = [torch.rand(1, c, 64 // 2**i, 64 // 2**i) for i, c in enumerate((64, 64, 128, 256, 512), start=1)]
-    out = dec(feats)
-    assert set(out) == {("disp", 0), ("disp", 2), "penultimate"}
-    assert out[("disp", 2)].shape == (1, 1, 16, 16)
-    assert ((out[("disp", 0)] > 0) & (out[("disp", 0)] < 1)).all()
+    out, penultimate = dec(feats)
+    assert set(out) == {0, 2} and penultimate.shape == (1, 16, 64, 64)
+    assert out[2].shape == (1, 1, 16, 16)
+    assert ((out[0] > 0) & (out[0] < 1)).all()
+    assert sorted(dict(dec.named_parameters())) == sorted(
+        [f"convs.upconv_{i}_{j}.conv.conv.{w}" for i in range(5) for j in (0, 1) for w in ("weight", "bias")]
+        + [f"convs.dispconv_{s}.conv.{w}" for s in (0, 2) for w in ("weight", "bias")]
+    )  # Monodepth2's parameter names
 
 
 def test_parameter_count(net):
@@ -263,36 +268,3 @@ def test_parameter_count(net):
     decoder = sum(p.numel() for p in net.decoder.parameters())
     assert decoder == 3_152_724
     assert total == 11_176_512 + reduce_conv + decoder == 14_421_460
-
-
-def test_normalise_cost_keeps_the_best_plane_and_ignores_level_and_gain():
-    from learning.depth_net import normalise_cost
-
-    g = torch.Generator().manual_seed(0)
-    raw = 0.5 + 0.02 * torch.rand(2, 16, 6, 8, generator=g, dtype=torch.float64)
-    raw[:, 5] -= 0.05  # a clear minimum at plane 5
-    out = normalise_cost(raw)
-    assert torch.equal(out.argmin(1), raw.argmin(1))
-    # Standardised per pixel: zero mean across the planes, spread near 1 where the planes differ.
-    torch.testing.assert_close(out.mean(1), torch.zeros(2, 6, 8, dtype=torch.float64), atol=1e-9, rtol=0)
-    assert 0.5 < float(out.std(1).mean()) < 1.0  # below 1 by the floor
-    # A gain on the features scales the cost; the floor is relative to the level, so nothing moves.
-    torch.testing.assert_close(normalise_cost(3 * raw), out, rtol=1e-4, atol=1e-5)
-    # No valid source: the cost is all zeros and stays zero; a flat pixel stays near zero.
-    assert torch.equal(normalise_cost(torch.zeros(1, 4, 2, 2)), torch.zeros(1, 4, 2, 2))
-    flat = torch.full((1, 8, 1, 1), 0.5) + 1e-5 * torch.arange(8.0).view(1, 8, 1, 1)
-    assert float(normalise_cost(flat).abs().max()) < 0.01
-
-
-def test_cost_normalisation_option_changes_what_the_encoder_sees():
-    torch.manual_seed(0)
-    net = DepthNet(num_bins=8, cost_normalisation="per_pixel").eval()
-    x, src = torch.rand(1, 3, 64, 64), torch.rand(1, 1, 3, 64, 64)
-    pose = torch.eye(4)[None, None].clone()
-    pose[..., 0, 3] = 2.0
-    K = torch.tensor([[[50.0, 0, 32], [0, 50, 32], [0, 0, 1]]])
-    with torch.no_grad():
-        cost = net(x, src, pose, K)["cost_volume"]
-    torch.testing.assert_close(cost.mean(1), torch.zeros_like(cost[:, 0]), atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match="cost_normalisation"):
-        DepthNet(num_bins=8, cost_normalisation="softmax")

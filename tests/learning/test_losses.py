@@ -6,7 +6,6 @@ import torch
 from geometry.photometric import edge_aware_smoothness
 from learning.losses import (
     TERM_NAMES,
-    Ablation,
     LossWeights,
     cross_teaching_loss,
     median_align,
@@ -163,7 +162,7 @@ def test_min_reprojection_picks_best_source_and_honours_validity():
     assert min_reprojection_loss(target, other.unsqueeze(1), image_mask=fov).item() == 0.0
 
 
-# ---------------------------------------------------------------- total and ablation
+# ---------------------------------------------------------------- the weighted total
 
 
 def _terms():
@@ -179,7 +178,7 @@ def _terms():
 
 def test_total_matches_hand_sum_with_paper_weights():
     terms = _terms()
-    total, log = total_loss(terms, LossWeights(), Ablation())
+    total, log = total_loss(terms, LossWeights(scale_band=0.1))
     expected = 1.0 * 0.7 + 0.02 * 0.3 + 0.002 * 0.2 + 1e-4 * 1.5 + 0.1 * 0.5  # pose prior off by default
     assert total.item() == pytest.approx(expected, rel=1e-6)
     assert log["total"] == pytest.approx(expected, rel=1e-6)
@@ -192,21 +191,23 @@ def test_total_matches_hand_sum_with_paper_weights():
 
 def test_switched_off_terms_contribute_nothing_and_need_not_be_present():
     terms = _terms()
-    ablation = Ablation(cross_teaching=False, self_teaching=False, scale_band=False)
-    total, log = total_loss(terms, LossWeights(), ablation)
+    weights = LossWeights(cross_teaching=0, self_teaching=0)  # the paper's: no scale band, no pose prior
+    total, log = total_loss(terms, weights)
     assert total.item() == pytest.approx(0.7 + 1e-4 * 1.5, rel=1e-6)
-    assert "cross_teaching" not in log and "self_teaching" not in log
+    assert set(log) == {"patch", "smoothness", "total"}
     total.backward()
     assert terms["cross_teaching"].grad is None and terms["self_teaching"].grad is None
     only = {"patch": torch.tensor(2.0), "smoothness": torch.tensor(1.0)}
-    total2, _ = total_loss(only, LossWeights(smoothness=0.5), ablation)
+    total2, _ = total_loss(only, LossWeights(smoothness=0.5, cross_teaching=0, self_teaching=0))
     assert total2.item() == pytest.approx(2.5)
-    total3, _ = total_loss(
-        {"patch": torch.tensor(2.0)},
-        LossWeights(),
-        Ablation(False, False, False, False, smoothness=False, scale_band=False),
-    )
-    assert total3.item() == 2.0
+    patch_only = LossWeights(cross_teaching=0, self_teaching=0, smoothness=0)
+    assert total_loss({"patch": torch.tensor(2.0)}, patch_only)[0].item() == 2.0
+    assert patch_only.enabled_terms() == ("patch",)
+    assert LossWeights(pose_prior=1, scale_band=1).enabled_terms() == TERM_NAMES
+    with pytest.raises(ValueError, match="nothing to train"):
+        total_loss({}, LossWeights(*(0.0,) * 6))
+    with pytest.raises(ValueError, match=">= 0"):
+        LossWeights(smoothness=-1.0)
 
 
 def test_total_rejects_missing_and_unknown_terms():
@@ -218,22 +219,6 @@ def test_total_rejects_missing_and_unknown_terms():
         total_loss({**_terms(), "cross_teach": torch.tensor(1.0)})
     with pytest.raises(ValueError, match="scalar"):
         total_loss({**_terms(), "patch": torch.ones(2)})
-
-
-def test_ablation_rows_and_photometric_modes():
-    assert Ablation.table3(5) == Ablation()
-    row1 = Ablation.table3(1)
-    assert not row1.cost_volume and row1.photometric_mode == "pixel"
-    assert row1.enabled_terms() == ("patch", "smoothness", "scale_band")
-    assert Ablation.table3(3).photometric_mode == "learnable"
-    assert Ablation.table3(4).enabled_terms() == ("patch", "cross_teaching", "smoothness", "scale_band")
-    assert Ablation(learnable_patchmatch=False, fixed_patchmatch=True).photometric_mode == "fixed"
-    assert Ablation(pose_prior=True).enabled_terms() == TERM_NAMES
-    assert "pose_prior" not in Ablation().enabled_terms()  # off unless asked for
-    with pytest.raises(ValueError):
-        Ablation(fixed_patchmatch=True)
-    with pytest.raises(ValueError):
-        Ablation.table3(6)
 
 
 def test_scale_band_is_zero_inside_and_squared_log_distance_outside():

@@ -5,7 +5,7 @@ import torch
 
 from geometry.keypoints import select_keypoints
 from learning.inference import StreamingDepth, predict_batch
-from learning.losses import Ablation
+from learning.losses import LossWeights
 from learning.model import ModelSettings, MultiFrameDepthModel
 
 
@@ -35,35 +35,58 @@ def _batch(B=2, H=64, W=96, static=(True, False)):
     )
 
 
+NO_TEACHING = dict(cross_teaching=0.0, self_teaching=0.0)
+
+
 @pytest.mark.parametrize(
-    "ablation",
+    "settings, weights",
     [
-        Ablation(),
-        Ablation.table3(1),
-        Ablation.table3(2),
-        Ablation(learnable_patchmatch=False, fixed_patchmatch=True),
+        (dict(), dict()),
+        (dict(cost_volume=False, patch="pixel"), NO_TEACHING),  # paper Table 3, row 1
+        (dict(patch="pixel"), NO_TEACHING),  # row 2
+        (dict(patch="fixed"), dict()),  # Table 5, PM
     ],
     ids=["full", "table3-row1", "table3-row2", "fixed-pm"],
 )
-def test_training_step_reaches_every_parameter(ablation):
-    model = MultiFrameDepthModel(ModelSettings(num_bins=8, ablation=ablation)).train()
-    total, log, _ = model.training_losses(_batch(), teacher=_Teacher())
-    assert torch.isfinite(total) and set(log) >= set(ablation.enabled_terms())
+def test_training_step_reaches_every_parameter(settings, weights):
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8, **settings)).train()
+    w = LossWeights(**weights)
+    total, log, _ = model.training_losses(_batch(), teacher=_Teacher(), weights=w)
+    assert torch.isfinite(total) and set(log) - {"d_min", "d_max", "total"} == set(w.enabled_terms())
     total.backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     # The offset generator's first conv gets no gradient while the zero-initialised last conv is zero.
     assert all(n.startswith("patchmatch.offset_generator.conv1") for n in missing), missing
 
 
+def test_switched_off_terms_are_not_computed():
+    """Weight 0 skips a term's forward pass: without a teacher, cross-teaching 0 trains; self-teaching 0
+    leaves the appearance simulator's random stream untouched."""
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).train()
+    torch.manual_seed(5)
+    _, log, _ = model.training_losses(_batch(), teacher=None, weights=LossWeights(**NO_TEACHING))
+    state = torch.get_rng_state()
+    assert "cross_teaching" not in log and "self_teaching" not in log
+    torch.manual_seed(5)
+    model.training_losses(_batch(), teacher=_Teacher(), weights=LossWeights(cross_teaching=0.0))
+    assert not torch.equal(torch.get_rng_state(), state)  # the simulator drew its random numbers
+
+
 def test_pose_prior_term_pulls_only_the_pose_net():
-    model = MultiFrameDepthModel(ModelSettings(num_bins=8, ablation=Ablation(pose_prior=True))).train()
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).train()
+    weights = LossWeights(pose_prior=1.0)
     batch = _batch()
     with pytest.raises(ValueError, match="pose_prior"):
-        model.training_losses(batch, teacher=_Teacher())
+        model.training_losses(batch, teacher=_Teacher(), weights=weights)
     prior = torch.eye(4).expand(2, 2, 4, 4).clone()
     prior[:, 0, 2, 3], prior[:, 1, 2, 3] = 1.0, -1.0  # t-1 ahead of the target, t+1 behind
-    batch.update(pose_prior=prior, pose_prior_valid=torch.ones(2, 2, dtype=torch.bool))
-    _, log, _ = model.training_losses(batch, teacher=_Teacher())
+    batch.update(
+        pose_prior=prior,
+        pose_prior_valid=torch.ones(2, 2, dtype=torch.bool),
+        pose_prior_points=torch.zeros(2, 2, 2, 8, 2),
+        pose_prior_weights=torch.zeros(2, 2, 8),
+    )
+    _, log, _ = model.training_losses(batch, teacher=_Teacher(), weights=weights)
     assert log["pose_prior"] > 0
     model.zero_grad()
     from learning.losses import pose_prior_loss
@@ -77,34 +100,13 @@ def test_pose_prior_term_pulls_only_the_pose_net():
     assert grads == {"pose_net"}
 
 
-def test_prior_pose_takes_rotation_and_direction_from_the_prior_and_length_from_the_net():
-    from geometry.camera import pose_from_axis_angle
-    from learning.model import _prior_with_predicted_length
-
-    predicted = pose_from_axis_angle(
-        torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]]), torch.tensor([[3.0, 0, 4], [0, 2.0, 0]])
-    )
-    predicted = predicted.view(1, 2, 4, 4).requires_grad_(True)
-    prior = pose_from_axis_angle(torch.tensor([[0.0, 0.0, 0.05]] * 2), torch.tensor([[0.0, 0, 1]] * 2)).view(
-        1, 2, 4, 4
-    )
-    mixed = _prior_with_predicted_length(predicted, prior, torch.tensor([[True, False]]))
-    torch.testing.assert_close(mixed[0, 0, :3, :3], prior[0, 0, :3, :3])
-    torch.testing.assert_close(mixed[0, 0, :3, 3], torch.tensor([0.0, 0.0, 5.0]))  # |(3, 0, 4)| = 5
-    torch.testing.assert_close(mixed[0, 1], predicted[0, 1])
-    mixed[0, 0, 2, 3].backward()
-    assert predicted.grad[0, 0, :3, 3].abs().sum() > 0 and predicted.grad[0, 0, :3, :3].abs().sum() == 0
-
-
 def test_fitted_prior_length_warps_with_a_pose_the_posenet_does_not_move():
-    """prior_length="fitted": trusted pairs warp with the prior's rotation and direction and the length that the
-    current depth fits to the prior's correspondences; the PoseNet only enters through the pose-prior term."""
+    """prior_pose_in_photometric: trusted pairs warp with the prior's rotation and direction and the length that
+    the current depth fits to the prior's correspondences; the PoseNet only enters through the pose-prior term."""
     from geometry.camera import pose_from_axis_angle
 
     torch.manual_seed(0)
-    settings = ModelSettings(
-        num_bins=8, prior_pose_in_photometric=True, prior_length="fitted", ablation=Ablation(pose_prior=True)
-    )
+    settings = ModelSettings(num_bins=8, prior_pose_in_photometric=True)
     model = MultiFrameDepthModel(settings).train()
     batch = _batch()
     B, N = 2, 32
@@ -123,7 +125,7 @@ def test_fitted_prior_length_warps_with_a_pose_the_posenet_does_not_move():
     )
     with torch.no_grad():
         poses = model.predict_poses(batch["images_aug"], batch["offsets"])
-        sources, src_from_tgt, src_valid, zero_cv = model._cost_volume_inputs(
+        sources, src_from_tgt, src_valid, zero_cv = model.cost_volume_inputs(
             batch, batch["images_aug"], poses
         )
         outputs = model.depth_net(
@@ -137,7 +139,7 @@ def test_fitted_prior_length_warps_with_a_pose_the_posenet_does_not_move():
     torch.testing.assert_close(used[:, 0, 2, 3], -expected, rtol=0.2, atol=0)
     torch.testing.assert_close(used[:, 1, 2, 3], expected, rtol=0.2, atol=0)
     torch.testing.assert_close(used[..., :3, :3], prior.view(B, 2, 4, 4)[..., :3, :3])
-    _, log, _ = model.training_losses(batch, teacher=_Teacher())
+    _, log, _ = model.training_losses(batch, teacher=_Teacher(), weights=LossWeights(pose_prior=1.0))
     assert log["pose_prior"] > 0
 
 

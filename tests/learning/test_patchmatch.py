@@ -503,7 +503,7 @@ def test_centre_reading_has_its_minimum_at_the_true_pose_on_rendered_frames(scen
     against the constant centre colour (an earlier reading) failed this: it rewards projections that
     coincide, i.e. zero translation or flat depth, and trained students to predict flat depth."""
     from geometry.keypoints import select_keypoints
-    from hybrid.synth import render_sequence
+    from geometry.synthetic import render_sequence
 
     seq = render_sequence(scene=scene, frames=12, size=(128, 96), seed=1000)
     images = torch.from_numpy(seq.images).permute(0, 3, 1, 2).double() / 255

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -170,7 +171,6 @@ def test_stage_losses_finite_and_gradients_reach_only_the_stage(teacher, stage):
             "transform_constraint",
             "transform_smoothness",
             "disparity_smoothness",
-            "scale_band",
         }
     )
     assert set(terms) == expected | {"total"}
@@ -285,7 +285,7 @@ def test_a_few_steps_lower_both_stages():
 def test_scale_band_pulls_a_teacher_at_max_depth_back():
     """A teacher whose depth sits at max_depth (the collapse seen on a cpu run) gets a gradient back."""
     torch.manual_seed(0)
-    t = AFTeacher(min_depth=0.5, max_depth=300.0)
+    t = AFTeacher(min_depth=0.5, max_depth=300.0, loss_weights=TeacherLossWeights(scale_band=0.1))
     t.train()
     B, H, W = 2, 64, 64
     target, s1 = _shifted_pair(B, H, W, shift=2, seed=1)
@@ -297,7 +297,7 @@ def test_scale_band_pulls_a_teacher_at_max_depth_back():
                 module.conv.bias.fill_(-30.0)  # sigmoid ~ 0: depth = max_depth everywhere
     _, terms = t.teacher_losses(target, sources, (-1, 1), _intrinsics(B, H, W), "depth")
     assert terms["scale_band"] == pytest.approx(math.log(300.0 / 80.0) ** 2, rel=1e-3)
-    off = AFTeacher(min_depth=0.5, max_depth=300.0, loss_weights=TeacherLossWeights(scale_band=0.0))
+    off = AFTeacher(min_depth=0.5, max_depth=300.0)  # AF-SfMLearner's weights: no scale band
     _, terms_off = off.teacher_losses(target, sources, (-1, 1), _intrinsics(B, H, W), "depth")
     assert "scale_band" not in terms_off
 
@@ -305,17 +305,30 @@ def test_scale_band_pulls_a_teacher_at_max_depth_back():
 # ------------------------------------------------------------------------------------ two-view pose source
 @pytest.fixture(scope="module")
 def prior_batch() -> dict:
-    """Two rendered lumen samples (3-frame steps) whose two-view poses are both trusted."""
-    from hybrid.data.samples import TripletDataset
-    from hybrid.data.sequence import Sequence
-    from hybrid.synth import render_sequence
+    """Two rendered lumen targets with sources 3 frames before and after, and their two-view poses (all
+    trusted), as the batch keys of learning.batch."""
+    from geometry.synthetic import render_sequence
+    from geometry.two_view import prior_tensors, relative_pose
 
     r = render_sequence(scene="lumen", frames=16, size=(128, 96), seed=1000)
-    seq = Sequence(
-        images=r.images, K=r.K, depths=r.depths, world_from_camera=r.world_from_camera, mask=r.mask
-    )
-    ds = TripletDataset([seq], 128, 96, num_keypoints=0, color_aug=False, frame_step_max=3, pose_prior=True)
-    samples = [s for s in (ds[i] for i in range(3, len(ds) - 3)) if bool(s["pose_prior_valid"].all())]
+    K = torch.from_numpy(r.K).float()
+    samples = []
+    for t in range(3, len(r.images) - 3):
+        frames = [r.images[t], r.images[t - 3], r.images[t + 3]]
+        priors = [prior_tensors(relative_pose(frames[0], f, r.K), 256) for f in frames[1:]]
+        if not all(p[1] for p in priors):
+            continue
+        samples.append(
+            {
+                "images": torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255,
+                "K": K,
+                "mask": torch.ones(1, 96, 128),
+                "pose_prior": torch.stack([p[0] for p in priors]),
+                "pose_prior_valid": torch.tensor([p[1] for p in priors]),
+                "pose_prior_points": torch.stack([p[2] for p in priors]),
+                "pose_prior_weights": torch.stack([p[3] for p in priors]),
+            }
+        )
     assert len(samples) >= 2
     return torch.utils.data.default_collate(samples[:2])
 
@@ -333,8 +346,8 @@ def _prior_losses(t: AFTeacher, batch: dict) -> dict:
 
 def test_two_view_pose_source_warps_with_the_fitted_prior_not_the_posenet(prior_batch):
     torch.manual_seed(0)
-    teachers = {src: AFTeacher(pose_source=src) for src in ("two_view", "posenet")}
-    teachers["posenet"].load_state_dict(teachers["two_view"].state_dict())
+    teachers = {src: AFTeacher(pose_source=src) for src in ("two_view_drop", "posenet")}
+    teachers["posenet"].load_state_dict(teachers["two_view_drop"].state_dict())
     before = {src: _prior_losses(t, prior_batch) for src, t in teachers.items()}
     for t in teachers.values():
         with torch.no_grad():
@@ -342,9 +355,9 @@ def test_two_view_pose_source_warps_with_the_fitted_prior_not_the_posenet(prior_
                 p.add_(0.05 * torch.randn_like(p))
     after = {src: _prior_losses(t, prior_batch) for src, t in teachers.items()}
     # Every pair is trusted: the warp ignores the PoseNet, whose distance to the fitted pose is a loss term.
-    assert before["two_view"]["trusted_pairs"] == 1.0
-    assert after["two_view"]["reprojection"] == pytest.approx(before["two_view"]["reprojection"], rel=1e-5)
-    assert after["two_view"]["pose_fit"] != pytest.approx(before["two_view"]["pose_fit"], rel=1e-3)
+    assert before["two_view_drop"]["trusted_pairs"] == 1.0
+    assert after["two_view_drop"]["reprojection"] == pytest.approx(before["two_view_drop"]["reprojection"], rel=1e-5)
+    assert after["two_view_drop"]["pose_fit"] != pytest.approx(before["two_view_drop"]["pose_fit"], rel=1e-3)
     assert after["posenet"]["reprojection"] != pytest.approx(before["posenet"]["reprojection"], rel=1e-3)
     assert "pose_fit" not in before["posenet"]
 

@@ -1,29 +1,11 @@
-"""Depth metrics of the evaluation protocol (DESIGN.md), their confidence intervals, and the paper's tables.
-
-Protocol (Monodepth2 / AF-SfMLearner, which the paper's anchors use), per frame:
-
-1. valid pixels: ``min_depth < gt < max_depth`` (1e-3 and 150 mm for SCARED and Hamlyn, 180 mm for
-   SERV-CT), intersected with an optional field-of-view mask and the finite, positive predictions;
-2. median scaling: ``pred *= median(gt) / median(pred)`` over the valid pixels (monocular depth has no scale);
-3. clamp the scaled prediction to ``[min_depth, max_depth]``;
-4. errors (Monodepth2's ``compute_errors``): abs_rel = mean(|gt - pred| / gt), sq_rel = mean((gt - pred)^2 /
-   gt), rmse = sqrt(mean((gt - pred)^2)), rmse_log = sqrt(mean((log gt - log pred)^2)), a1/a2/a3 = share of
-   pixels with max(gt / pred, pred / gt) < 1.25, 1.25^2, 1.25^3; plus mse = mean((gt - pred)^2), the "MSE"
-   column of the paper's Hamlyn table.
-
-Aggregation is over frames: the mean, and a 95% confidence interval from the t-distribution with n - 1
-degrees of freedom and the standard error with ddof=1 (``scipy.stats.t.interval(0.95, n - 1, mean, sem)``).
-That is what AF-SfMLearner's evaluation code computes, and the paper's CIs are over frames; with hundreds of
-frames it equals mean +- 1.96 sem to the third digit.
-"""
+"""Depth metrics of the evaluation protocol (``hybrid.evaluation``) and their confidence intervals, for
+dense ground truth and for sparse points (SfM, COLMAP)."""
 
 from __future__ import annotations
 
 import logging
-import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
-import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -31,35 +13,20 @@ from geometry.trajectory import mean_ci95
 
 __all__ = [
     "DEPTH_METRIC_KEYS",
-    "METRIC_LABELS",
     "compute_depth_errors",
     "frame_depth_metrics",
     "mean_ci95",
     "summarize",
     "evaluate_depth",
-    "resize_prediction",
     "sample_depth",
     "sparse_depth_agreement",
-    "format_table",
+    "inside_prediction",
+    "sparse_scores",
 ]
 
 logger = logging.getLogger(__name__)
 
 DEPTH_METRIC_KEYS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "mse")
-
-METRIC_LABELS: dict[str, str] = {
-    "abs_rel": "Abs Rel",
-    "sq_rel": "Sq Rel",
-    "rmse": "RMSE",
-    "rmse_log": "RMSE log",
-    "a1": "d<1.25",
-    "a2": "d<1.25^2",
-    "a3": "d<1.25^3",
-    "mse": "MSE",
-    "ate": "ATE",
-    "ate_rmse": "ATE RMSE",
-    "re": "RE",
-}
 
 
 def compute_depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
@@ -107,7 +74,7 @@ def frame_depth_metrics(
     if gt.ndim != 2 or gt.shape != pred.shape:
         raise ValueError(
             f"gt and pred must be H,W of the same size, got {gt.shape} and {pred.shape} "
-            "(resize the prediction to the ground truth first, e.g. with resize_prediction)"
+            "(resize the prediction to the ground truth first, e.g. with geometry.camera.resize_depth)"
         )
     valid = (gt > min_depth) & (gt < max_depth) & np.isfinite(pred) & (pred > 0)
     if mask is not None:
@@ -191,22 +158,6 @@ def evaluate_depth(
     return _aggregate(per_frame, ratios, used, n_skipped, return_per_frame)
 
 
-def resize_prediction(pred_depth: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
-    """Resize a predicted depth ``H,W`` to the ground truth's ``size_hw`` as Monodepth2 does.
-
-    Monodepth2 resizes the disparity (inverse depth) bilinearly and inverts it; resizing depth directly
-    would blur foreground edges toward the background differently.
-    """
-    pred = np.asarray(pred_depth, dtype=np.float32)
-    if pred.ndim != 2:
-        raise ValueError(f"pred_depth must be H,W, got {pred.shape}")
-    if pred.shape == tuple(size_hw):
-        return pred
-    disp = 1.0 / np.maximum(pred, 1e-12)
-    disp = cv2.resize(disp, (int(size_hw[1]), int(size_hw[0])), interpolation=cv2.INTER_LINEAR)
-    return 1.0 / disp
-
-
 def sample_depth(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear samples of a depth map ``H,W`` at pixels ``N,2`` (x, y; pixel centres at integers).
 
@@ -268,48 +219,48 @@ def sparse_depth_agreement(
     return _aggregate(per_frame, ratios, used, len(pred_depths) - len(used), return_per_frame)
 
 
-def _fmt(x: float, digits: int) -> str:
-    return "nan" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+def inside_prediction(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Points whose bilinear sample uses only predicted pixels (not the zero border outside the mask)."""
+    valid = (np.asarray(depth) > 0).astype(np.float64)
+    h, w = valid.shape
+    inside = (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1)
+    out = np.zeros(len(xy), bool)
+    if inside.any():
+        v = ndimage.map_coordinates(valid, [xy[inside, 1], xy[inside, 0]], order=1, mode="nearest")
+        out[inside] = v > 1 - 1e-6
+    return out
 
 
-def format_table(
-    rows: Mapping[str, Mapping[str, Mapping]],
-    keys: Sequence[str] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"),
-    digits: int | Mapping[str, int] = 3,
-    extra_columns: Mapping[str, Mapping[str, str]] | None = None,
-    latex: bool = False,
-) -> str:
-    """The paper's table layout: one row per method, each metric followed by its "95% CIs" column.
+def sparse_scores(
+    depth_of: Callable[[int], np.ndarray],
+    points: dict[int, tuple[np.ndarray, np.ndarray]],
+    min_points: int = 5,
+) -> dict:
+    """``sparse_depth_agreement`` over frames, one depth map in memory at a time.
 
-    rows: ``{method name: summary}`` where a summary maps metric key -> ``{"mean", "ci95": [lo, hi]}`` (the
-    output of ``evaluate_depth`` / ``summarize``). extra_columns: ``{column title: {method name: text}}``,
-    placed after the method name (e.g. ``{"V": {"ours": "2"}}``). ``latex`` gives ``&``-separated rows ending
-    in ``\\\\`` to paste into a tabular; otherwise columns are padded with spaces.
+    points: ``{frame: (xy M,2 in pixels of the depth maps, z M)}``. Returns the ``evaluate_depth`` shape.
     """
-    extra_columns = extra_columns or {}
-    header = ["Method", *extra_columns.keys()]
-    for k in keys:
-        header += [METRIC_LABELS.get(k, k), "95% CIs"]
-    body = []
-    for name, summary in rows.items():
-        line = [name] + [extra_columns[c].get(name, "-") for c in extra_columns]
-        for k in keys:
-            d = digits[k] if isinstance(digits, Mapping) else digits
-            entry = summary.get(k)
-            if entry is None:
-                line += ["-", "-"]
-                continue
-            lo, hi = entry["ci95"]
-            line += [_fmt(entry["mean"], d), f"[{_fmt(lo, d)}, {_fmt(hi, d)}]"]
-        body.append(line)
-    if latex:
-        return "\n".join(" & ".join(r) + r" \\" for r in [header, *body])
-    widths = [max(len(r[c]) for r in [header, *body]) for c in range(len(header))]
-
-    def fmt_row(r: list[str]) -> str:
-        return "  ".join(
-            cell.ljust(w) if c == 0 else cell.rjust(w) for c, (cell, w) in enumerate(zip(r, widths))
-        )
-
-    rule = "-" * len(fmt_row(header))
-    return "\n".join([fmt_row(header), rule, *map(fmt_row, body)])
+    per_frame: dict[str, list[float]] = {k: [] for k in DEPTH_METRIC_KEYS}
+    ratios, used, skipped = [], [], 0
+    for i in sorted(points):
+        xy, z = points[i]
+        depth = depth_of(i)
+        keep = inside_prediction(depth, np.asarray(xy, float).reshape(-1, 2)) & (np.asarray(z) > 0)
+        if keep.sum() < min_points:
+            skipped += 1
+            continue
+        r = sparse_depth_agreement([depth], [xy[keep]], [z[keep]], min_points, return_per_frame=True)
+        for k in DEPTH_METRIC_KEYS:
+            per_frame[k].append(r["per_frame"][k][0])
+        ratios.append(r["scale_ratio"]["median"])
+        used.append(i)
+    if not used:
+        raise ValueError(f"no frame has {min_points} or more points inside the predicted depth")
+    out = summarize(per_frame)
+    r = np.asarray(ratios)
+    out.update(
+        n_frames=len(used),
+        n_skipped=skipped,
+        scale_ratio={"median": float(np.median(r)), "std": float(np.std(r / np.median(r)))},
+    )
+    return out

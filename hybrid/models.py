@@ -1,0 +1,214 @@
+"""The student and the teacher as a run config describes them: build, load, and pick the device.
+
+``load_student`` is what every command that runs a trained model uses: a checkpoint given by the user,
+else the default weights shipped as package data (``hybrid/weights/default.pt``, when present), else a
+freshly initialised model with a loud warning (``source == "untrained"``), seeded so that it can be
+rebuilt exactly (:func:`student_from_record`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import torch
+
+from hybrid.checkpoint import load_checkpoint, load_state_strict
+from hybrid.config import TEACHER_WEIGHTS, TrainConfig, config_from_dict, config_to_dict, make_config
+from hybrid.errors import CheckpointError, ConfigError, DeviceError
+from learning.losses import TERM_NAMES, LossWeights
+from learning.model import ModelSettings, MultiFrameDepthModel
+from learning.teacher import AFTeacher, TeacherLossWeights
+
+__all__ = [
+    "LoadedModel",
+    "UNTRAINED_PRESET",
+    "UNTRAINED_SEED",
+    "UNTRAINED_WARNING",
+    "loss_weights",
+    "build_student",
+    "build_teacher",
+    "default_weights_path",
+    "load_student",
+    "load_teacher",
+    "pick_device",
+    "student_from_record",
+]
+
+logger = logging.getLogger(__name__)
+
+UNTRAINED_PRESET = "cpu"  # architecture and input size of the fallback model when no weights exist
+UNTRAINED_SEED = 0  # so that an evaluation can rebuild exactly the same untrained weights
+UNTRAINED_WARNING = (
+    "NO TRAINED WEIGHTS: the model is freshly initialised (no --checkpoint given and no default weights "
+    "installed), so these depth maps, poses and the point cloud are MEANINGLESS. Train one with "
+    "`python -m hybrid.train` and pass --checkpoint."
+)
+
+
+def default_weights_path() -> Path:
+    """Where the package's default student weights would be (package data ``hybrid/weights/default.pt``)."""
+    return Path(str(resources.files("hybrid").joinpath("weights", "default.pt")))
+
+
+def pick_device(name: str | None, local_rank: int = 0) -> torch.device:
+    """``name`` ("cuda", "mps", "cpu") checked for availability; by default cuda, then mps, then cpu."""
+    if name:
+        if name == "cuda" and not torch.cuda.is_available():
+            raise DeviceError("--device cuda: no CUDA device is available")
+        if name == "mps" and not torch.backends.mps.is_available():
+            raise DeviceError("--device mps: MPS is not available")
+        return torch.device(f"cuda:{local_rank}" if name == "cuda" else name)
+    if torch.cuda.is_available():
+        return torch.device(f"cuda:{local_rank}")
+    if torch.backends.mps.is_available():
+        return torch.device("mps")
+    return torch.device("cpu")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Building
+# ----------------------------------------------------------------------------------------------------------
+def loss_weights(cfg: TrainConfig) -> LossWeights:
+    """The student's loss weights of ``cfg`` (0 = term off)."""
+    return LossWeights(**{name: getattr(cfg.loss, name) for name in TERM_NAMES})
+
+
+def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
+    """The multi-frame student that ``cfg`` describes, freshly initialised (from the torch RNG)."""
+    m = cfg.model
+    return MultiFrameDepthModel(
+        ModelSettings(
+            num_bins=m.num_bins,
+            bin_spacing=m.bin_spacing,
+            d_min_init=m.d_min_init,
+            d_max_init=m.d_max_init,
+            min_depth=m.min_depth,
+            max_depth=m.max_depth,
+            range_momentum=m.range_momentum,
+            pretrained_path=m.pretrained_path,
+            patch_stride=m.patch_stride,
+            correlation_window=m.correlation_window,
+            cost_volume_chunk=m.cost_volume_chunk or None,
+            translation_scale=m.translation_scale,
+            cost_volume=m.cost_volume,
+            patch=m.patch,
+            scale_band_mm=tuple(cfg.loss.scale_band_mm),
+            prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,
+        )
+    )
+
+
+def build_teacher(cfg: TrainConfig) -> AFTeacher:
+    """The single-frame AF-SfMLearner-style teacher that ``cfg`` describes, freshly initialised."""
+    m = cfg.model
+    return AFTeacher(
+        min_depth=m.min_depth,
+        max_depth=m.max_depth,
+        translation_scale=m.translation_scale,
+        pretrained_path=m.pretrained_path or None,
+        loss_weights=TeacherLossWeights(
+            **{name: getattr(cfg.teacher, name) for name in TEACHER_WEIGHTS},
+            scale_band_mm=tuple(cfg.loss.scale_band_mm),
+        ),
+        pose_source=cfg.teacher.pose_source,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------------------------
+def load_teacher(path: str | os.PathLike, cfg: TrainConfig, device: torch.device | str = "cpu") -> AFTeacher:
+    """A frozen teacher from a ``teacher`` checkpoint; CheckpointError when it does not fit ``cfg``."""
+    path = Path(path)
+    ckpt = load_checkpoint(path, kind="teacher")
+    teacher = build_teacher(cfg)
+    load_state_strict(teacher, ckpt["model"], path)
+    return teacher.to(device).freeze()
+
+
+@dataclass
+class LoadedModel:
+    """A student model in eval mode and where it came from (``source``: checkpoint, default or untrained)."""
+
+    model: MultiFrameDepthModel
+    cfg: TrainConfig
+    source: str
+    checkpoint: Path | None
+    step: int | None = None
+
+    @property
+    def untrained(self) -> bool:
+        return self.source == "untrained"
+
+    def record(self) -> dict:
+        """What :func:`student_from_record` needs to rebuild this model (written into outputs)."""
+        r = self.model.depth_net.cost_volume.depth_range
+        return {
+            "source": self.source,
+            "checkpoint": str(self.checkpoint) if self.checkpoint else None,
+            "step": self.step,
+            "preset": self.cfg.preset,
+            "config": config_to_dict(self.cfg),
+            "seed": UNTRAINED_SEED if self.untrained else None,
+            "depth_range": [float(r.d_min), float(r.d_max)],
+        }
+
+
+def _untrained(cfg: TrainConfig, seed: int, device: torch.device) -> LoadedModel:
+    with torch.random.fork_rng(
+        devices=[]
+    ):  # seeded (evaluations rebuild it) without touching the caller's RNG
+        torch.manual_seed(seed)
+        model = build_student(cfg)
+    return LoadedModel(model.to(device).eval(), cfg, "untrained", None)
+
+
+def load_student(
+    checkpoint: str | os.PathLike | None,
+    device: torch.device | str = "cpu",
+    default_weights: str | os.PathLike | None = None,
+) -> LoadedModel:
+    """The student to run: ``checkpoint``; else the default weights (:func:`default_weights_path`, or
+    ``default_weights``) when they exist; else a freshly initialised model (preset ``cpu``, seed 0) with a
+    loud warning.
+
+    Raises ``CheckpointError`` for a missing or unreadable file, a teacher checkpoint, or weights of another
+    architecture.
+    """
+    device = torch.device(device)
+    default = Path(default_weights) if default_weights is not None else default_weights_path()
+    path, source = (Path(checkpoint), "checkpoint") if checkpoint else (default, "default")
+    if checkpoint is None and not default.is_file():
+        logger.warning("!" * 100)
+        logger.warning(UNTRAINED_WARNING)
+        logger.warning("!" * 100)
+        return _untrained(make_config(UNTRAINED_PRESET), UNTRAINED_SEED, device)
+    ckpt = load_checkpoint(path, kind="student", map_location="cpu")
+    if "config" not in ckpt:
+        raise CheckpointError(f"{path}: student checkpoint without a config entry (written by hybrid.train?)")
+    try:
+        cfg = config_from_dict(ckpt["config"], str(path))
+    except ConfigError as e:
+        raise CheckpointError(f"{path}: its config does not fit this version: {e}") from None
+    try:
+        model = build_student(cfg)
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{path}: cannot build the model its config describes: {e}") from None
+    load_state_strict(model, ckpt["model"], path)
+    step = ckpt.get("step")
+    logger.info("loaded %s (step %s, preset %s)", path, step, cfg.preset)
+    return LoadedModel(
+        model.to(device).eval(), cfg, source, path.resolve(), None if step is None else int(step)
+    )
+
+
+def student_from_record(record: dict, device: torch.device | str = "cpu") -> LoadedModel:
+    """Rebuild the model that :meth:`LoadedModel.record` described (the untrained one from its seed)."""
+    if record["source"] == "untrained":
+        cfg = config_from_dict(record["config"], "model record")
+        return _untrained(cfg, record.get("seed", UNTRAINED_SEED), torch.device(device))
+    return load_student(record["checkpoint"], device)

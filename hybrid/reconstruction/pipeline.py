@@ -1,0 +1,295 @@
+"""The whole reconstruction of a recorded sequence: depth maps, camera poses, a point cloud, a COLMAP model.
+
+SEQUENCE is a plain sequence folder, a video file or the sinus SfM folder (``hybrid.data.readers``). The
+multi-frame model runs in streaming mode (``hybrid.reconstruction.streaming``) with V cached source frames:
+each frame is cropped to the field-of-view mask's bounding box (when there is a mask), resized to the
+network's input size (the checkpoint config's ``data.width`` x ``data.height``, or ``size``) with K scaled
+alongside, and its depth is mapped back to the full input frame (zeros outside the crop and the mask).
+
+The output folder (default ``SEQUENCE/reconstruction/``; for a video ``<video stem>_reconstruction/``
+beside it) receives::
+
+    depth/NNNNNN.npy      float32 H,W at the input frame's resolution, in the model's units (see below)
+    depth_vis/NNNNNN.png  coloured depth (near = bright)
+    poses.txt             TUM world_from_camera, one line per frame (refined when refine is on)
+    poses_unrefined.txt   the chained network poses (only with refinement)
+    cloud.ply             fused, coloured, voxel-downsampled cloud (binary PLY: MeshLab, Open3D, CloudCompare)
+    sparse/               COLMAP model (cameras/images/points3D .bin, written by pycolmap): poses + cloud
+    preview.png, trajectory.png, report.html, reconstruction.json
+
+Units: self-supervised monocular depth has no metric scale, so depth and translations are in the model's own
+units (nominally mm, since training starts the depth range in mm, but only up to an unknown scale);
+``hybrid.evaluation`` compares them with ground truth after median / Sim(3) scaling. Everything is written
+into a temporary folder beside the output and renamed into place at the end: a failed run leaves nothing
+that looks complete.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from geometry.camera import write_tum
+from geometry.pointcloud import cloud_settings, fuse_depth_maps, write_ply
+from geometry.sfm import write_colmap_model
+from hybrid.data.readers import read_sequence
+from hybrid.data.sequence import Sequence
+from hybrid.errors import ReconstructionError
+from hybrid.io import write_json
+from hybrid.models import UNTRAINED_WARNING, LoadedModel, load_student, pick_device
+from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
+from hybrid.reconstruction.intrinsics import estimate_intrinsics
+from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
+from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
+from hybrid.report import colorize_depth, trajectory_figure
+
+__all__ = ["ReconstructOptions", "default_out_dir", "reconstruct"]
+
+logger = logging.getLogger(__name__)
+
+
+def default_out_dir(sequence_path: Path) -> Path:
+    """``SEQUENCE/reconstruction/``, or ``<video stem>_reconstruction/`` beside a video."""
+    if sequence_path.is_file():
+        return sequence_path.with_name(f"{sequence_path.stem}_reconstruction")
+    return sequence_path / "reconstruction"
+
+
+def _check_out_dir(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise ReconstructionError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise ReconstructionError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
+
+
+def _missing_intrinsics_message(seq: Sequence, path: Path) -> str:
+    where = path.with_name("intrinsics.txt") if path.is_file() else path / "intrinsics.txt"
+    return (
+        f"{path}: the camera intrinsics are unknown. Provide them as {where} (3 rows of 3 numbers: "
+        "'fx 0 cx' / '0 fy cy' / '0 0 1', in pixels of the frames, pixel centres at integer coordinates), "
+        "or pass --estimate-intrinsics to estimate them with COLMAP self-calibration"
+    )
+
+
+@dataclass
+class ReconstructOptions:
+    """What ``python -m hybrid.reconstruct`` takes (see its ``--help``)."""
+
+    sequence: Path
+    out: Path | None = None
+    checkpoint: Path | None = None
+    num_sources: int = 2
+    refine: bool = True
+    max_frames: int | None = None
+    size: tuple[int, int] | None = None  # (width, height) network input override
+    estimate_intrinsics: bool = False
+    device: str | None = None
+    overwrite: bool = False
+    progress: bool = True
+    default_weights: Path | None = None
+
+
+def reconstruct(opts: ReconstructOptions) -> dict:
+    """Run the whole reconstruction (see the module docstring); returns the ``reconstruction.json`` dict.
+
+    Raises SequenceError, CheckpointError or ReconstructionError for bad input; nothing is left at the
+    output path on failure.
+    """
+    wall0 = time.perf_counter()
+    path = Path(opts.sequence)
+    seq = read_sequence(path)
+    out = Path(opts.out) if opts.out else default_out_dir(path)
+    _check_out_dir(out, opts.overwrite)
+    if opts.max_frames is not None:
+        if opts.max_frames < 1:
+            raise ReconstructionError(f"--max-frames must be >= 1, got {opts.max_frames}")
+        seq = seq.subset(range(min(opts.max_frames, len(seq))))
+    V = int(opts.num_sources)
+    if V < 0:
+        raise ReconstructionError(f"--frames must be >= 0, got {V}")
+    if len(seq) < V + 1:
+        raise ReconstructionError(
+            f"{path}: {len(seq)} frame(s), but V = {V} source frames need at least {V + 1}; pass a smaller --frames"
+        )
+    if seq.K is None and not opts.estimate_intrinsics:
+        raise ReconstructionError(_missing_intrinsics_message(seq, path))
+
+    device = pick_device(opts.device)
+    loaded = load_student(opts.checkpoint, device, opts.default_weights)
+    width, height = opts.size or (loaded.cfg.data.width, loaded.cfg.data.height)
+
+    warnings: list[str] = []
+    if loaded.untrained:
+        warnings.append(UNTRAINED_WARNING)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        intrinsics = {"source": "intrinsics given with the sequence"}
+        if seq.K is None:
+            logger.info("estimating intrinsics with COLMAP self-calibration (--estimate-intrinsics)")
+            K_est, est = estimate_intrinsics(seq, tmp / "_intrinsics")
+            shutil.rmtree(tmp / "_intrinsics", ignore_errors=True)
+            intrinsics = {"source": "ESTIMATED by " + est["method"], **est}
+            warnings.append(
+                f"intrinsics were estimated by COLMAP self-calibration ({est['registered']} frames registered): "
+                f"fx {K_est[0, 0]:.1f}, fy {K_est[1, 1]:.1f}, cx {K_est[0, 2]:.1f}, cy {K_est[1, 2]:.1f} px"
+                + (f"; {est['warning']}" if "warning" in est else "")
+            )
+            logger.warning(warnings[-1])
+            seq = replace(seq, K=K_est)
+        plan = plan_frames(seq, width, height)
+        info = _run_and_write(seq, plan, loaded, V, opts, tmp, device, warnings, intrinsics, path, wall0)
+        old = None
+        if out.exists():
+            old = out.with_name(f".{out.name}.{os.getpid()}.old")
+            os.rename(out, old)
+        os.rename(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    logger.info("wrote %s", out)
+    info["out"] = str(out)
+    return info
+
+
+def _run_and_write(
+    seq: Sequence,
+    plan: FramePlan,
+    loaded: LoadedModel,
+    V: int,
+    opts: ReconstructOptions,
+    tmp: Path,
+    device: torch.device,
+    warnings: list[str],
+    intrinsics: dict,
+    path: Path,
+    wall0: float,
+) -> dict:
+    """Inference, refinement, cloud, COLMAP model, pictures, reconstruction.json and report, all into ``tmp``."""
+    n = len(seq)
+    (tmp / "depth").mkdir()
+    (tmp / "depth_vis").mkdir()
+    skip = SKIP_DELTAS if opts.refine else ()
+    preview_idx = sorted(set(np.linspace(0, n - 1, min(n, 6)).round().astype(int).tolist()))
+    preview_images, preview_depths = [], []
+    medians = []
+    vis_range = None
+    inference = None
+    net_t0 = time.perf_counter()
+    for i, res in run_inference(loaded.model, plan, V, device, skip, opts.progress):
+        inference = res["inference"]
+        depth = res["depth_full"]
+        np.save(tmp / "depth" / f"{i:06d}.npy", depth)
+        valid = depth > 0
+        if vis_range is None and valid.any():  # one colour scale for the whole sequence (no flicker)
+            vis_range = (float(np.percentile(depth[valid], 2)), float(np.percentile(depth[valid], 98)))
+        vis = colorize_depth(depth, *(vis_range or (None, None)), mask=plan.mask)
+        cv2.imwrite(str(tmp / "depth_vis" / f"{i:06d}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
+        medians.append(float(np.median(depth[valid])) if valid.any() else np.nan)
+        if i in preview_idx:
+            x0, y0, cw, ch = plan.crop  # the preview drops the black border around a round field of view
+            preview_images.append(seq.image(i)[y0 : y0 + ch, x0 : x0 + cw])
+            preview_depths.append(vis[y0 : y0 + ch, x0 : x0 + cw])
+    stream_seconds = time.perf_counter() - net_t0
+    unrefined = np.stack(inference.poses)
+    times = dict(inference.times)
+
+    t0 = time.perf_counter()
+    poses = refine_trajectory(inference.edges, unrefined) if opts.refine else unrefined
+    times["pose_graph"] = time.perf_counter() - t0
+    write_tum(tmp / "poses.txt", poses)
+    if opts.refine:
+        write_tum(tmp / "poses_unrefined.txt", unrefined)
+
+    t0 = time.perf_counter()
+    median_depth = float(np.nanmedian(medians)) if np.isfinite(medians).any() else 1.0
+    cs = cloud_settings(plan.full_hw, median_depth)
+    try:
+        points, colours = fuse_depth_maps(
+            lambda i: np.load(tmp / "depth" / f"{i:06d}.npy"),
+            plan.K_full,
+            poses,
+            images=seq.image,
+            masks=plan.mask,
+            stride=cs["stride"],
+            voxel_size=cs["voxel_size"],
+        )
+    except ValueError as e:
+        raise ReconstructionError(f"{path}: {e}") from None
+    write_ply(tmp / "cloud.ply", points, colours)
+    times["cloud"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    names = frame_names(seq)
+    H, W = plan.full_hw
+    keep = (
+        np.random.default_rng(0).permutation(len(points))[:200_000] if len(points) > 200_000 else slice(None)
+    )
+    write_colmap_model(
+        tmp / "sparse",
+        plan.K_full,
+        (W, H),
+        poses,
+        points[keep],
+        colours[keep] if colours is not None else None,
+        names,
+    )
+    times["colmap_model"] = time.perf_counter() - t0
+
+    trajectories = {"network": unrefined[:, :3, 3]}
+    if opts.refine:
+        trajectories["refined"] = poses[:, :3, 3]
+    (tmp / "trajectory.png").write_bytes(trajectory_figure(trajectories))
+    if preview_images:
+        cv2.imwrite(
+            str(tmp / "preview.png"),
+            cv2.cvtColor(preview_image(preview_images, preview_depths), cv2.COLOR_RGB2BGR),
+        )
+
+    wall = time.perf_counter() - wall0
+    network_seconds = sum(v for k, v in times.items() if k in ("total", "skip_pose"))
+    info = {
+        "sequence": str(path.resolve()),
+        "sequence_name": seq.name or path.name,
+        "num_frames": n,
+        "max_frames": opts.max_frames,
+        "frame_names": names,
+        "num_sources": V,
+        "refine": bool(opts.refine),
+        "skip_deltas": list(SKIP_DELTAS) if opts.refine else [],
+        "input_size": [W, H],
+        "network_size": [plan.net_hw[1], plan.net_hw[0]],
+        "crop": list(plan.crop),
+        "has_mask": plan.mask is not None,
+        "K_full": plan.K_full,
+        "K_network": plan.K_net,
+        "intrinsics": intrinsics,
+        "units": "model (self-supervised: unknown scale, nominally mm)",
+        "model": loaded.record(),
+        "device": str(device),
+        "fps": {
+            "total": n / wall,
+            "network": n / max(network_seconds, 1e-9),
+            "streaming": n / stream_seconds,
+        },
+        "timings": {**times, "wall": wall},
+        "cloud": {**cs, "num_points": int(len(points)), "median_depth": median_depth},
+        "depth_vis_range": vis_range,
+        "warnings": warnings,
+        "notes": list(seq.notes),
+    }
+    write_json(tmp / INFO_NAME, info)
+    render_report(tmp)
+    return info

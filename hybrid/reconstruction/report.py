@@ -1,0 +1,77 @@
+"""The reconstruction's HTML report: the run's settings and timings, depth previews and the trajectory.
+
+``build_report`` returns the report for further sections (``hybrid.evaluation`` adds its metrics);
+``render_report`` writes it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hybrid.report import HtmlReport, image_grid
+
+__all__ = ["INFO_NAME", "build_report", "render_report", "preview_image"]
+
+INFO_NAME = "reconstruction.json"
+
+
+def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
+    """The report of the reconstruction in ``recon_dir`` (its ``reconstruction.json`` and pictures)."""
+    recon_dir = Path(recon_dir)
+    info = json.loads((recon_dir / INFO_NAME).read_text())
+    rep = HtmlReport(f"Reconstruction of {info['sequence_name']}")
+    for w in info.get("warnings", []):
+        rep.heading(f"WARNING: {w}", 2)
+    rep.heading("Run", 2)
+    model = info["model"]
+    rows = [
+        ("sequence", info["sequence"]),
+        ("frames", info["num_frames"]),
+        ("input size (W x H)", "x".join(map(str, info["input_size"]))),
+        ("network input (W x H)", "x".join(map(str, info["network_size"]))),
+        ("crop (x0, y0, w, h)", ", ".join(map(str, info["crop"]))),
+        ("model", model["source"] + (f": {model['checkpoint']}" if model.get("checkpoint") else "")),
+        ("source frames V", info["num_sources"]),
+        (
+            "pose-graph refinement",
+            "on (skip pairs " + ", ".join(map(str, info["skip_deltas"])) + ")" if info["refine"] else "off",
+        ),
+        ("intrinsics", info["intrinsics"]["source"]),
+        ("units", info["units"]),
+        (
+            "frames per second",
+            f"{info['fps']['total']:.2f} overall, {info['fps']['network']:.2f} network only",
+        ),
+    ]
+    rep.table(["setting", "value"], rows)
+    rep.table(["part", "seconds (all frames)"], [(k, float(v)) for k, v in info["timings"].items()])
+    if (recon_dir / "preview.png").is_file():
+        rep.heading("Depth", 2)
+        rep.image(
+            (recon_dir / "preview.png").read_bytes(),
+            "frames (top) and predicted depth (bottom; bright = near)",
+        )
+    if (recon_dir / "trajectory.png").is_file():
+        rep.heading("Trajectory", 2)
+        rep.image((recon_dir / "trajectory.png").read_bytes(), "camera centres")
+    return rep
+
+
+def render_report(recon_dir: str | os.PathLike) -> Path:
+    """(Re-)write ``recon_dir/report.html`` (see :func:`build_report`)."""
+    return build_report(recon_dir).write(Path(recon_dir) / "report.html")
+
+
+def preview_image(images: list[np.ndarray], depths: list[np.ndarray], tile_width: int = 240) -> np.ndarray:
+    """Frames on the top row, their coloured depth maps below, each tile ``tile_width`` pixels wide."""
+    h, w = images[0].shape[:2]
+    tw = min(tile_width, w)
+    th = max(1, round(h * tw / w))
+    top = [cv2.resize(im, (tw, th), interpolation=cv2.INTER_AREA) for im in images]
+    bottom = [cv2.resize(d, (tw, th), interpolation=cv2.INTER_NEAREST) for d in depths]
+    return image_grid(top + bottom, cols=len(images))
