@@ -8,7 +8,8 @@ sources (t-1, t+1), ``V`` cost-volume lookup frames, ``N`` keypoints, ``P`` pose
 
 ``depth_gt`` is always present (zeros where a sequence has no depth) with ``depth_gt_valid``, so that a batch
 mixing sequences with and without ground truth collates. The keypoint keys are present when the dataset
-selects keypoints (the patch losses), the ``pose_prior*`` keys when it computes classical two-view poses.
+selects keypoints (the patch losses), the ``pose_prior*`` keys when it computes classical two-view poses,
+the ``pose_gt*`` keys when asked for ground-truth poses (oracle experiments; never used in training).
 """
 
 from __future__ import annotations
@@ -62,6 +63,8 @@ BATCH_FIELDS: dict[str, BatchField] = {
     "pose_prior_valid": BatchField("B,S", "bool", "the two-view check trusts the pose", True),
     "pose_prior_points": BatchField("B,S,2,P,2", "float", "its correspondences: target, source pixels", True),
     "pose_prior_weights": BatchField("B,S,P", "float", "1 for a correspondence, 0 for padding", True),
+    "pose_gt": BatchField("B,S,4,4", "float", "ground-truth src_from_tgt of the loss sources (probes)", True),
+    "pose_gt_valid": BatchField("B,S", "bool", "the sequence has ground-truth poses", True),
 }
 ALWAYS_PRESENT = tuple(k for k, f in BATCH_FIELDS.items() if not f.optional)  # in every dataset's batch
 # What the student's training step reads (plus the keypoints for a patch loss, the prior for its terms).

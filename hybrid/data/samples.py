@@ -56,6 +56,11 @@ class TripletDataset(Dataset):
             translation; :func:`geometry.two_view.relative_pose`), ``pose_prior_valid`` ``S``, and the pose's
             correspondences ``pose_prior_points`` ``S,2,N,2`` (target pixels, source pixels) with
             ``pose_prior_weights`` ``S,N`` (0 = padding; N = ``PRIOR_POINTS``). Cached.
+        ground_truth_poses: add ``pose_gt`` ``S,4,4`` (the true ``src_from_tgt`` of the loss sources, from the
+            sequence's poses; identity and ``pose_gt_valid`` False for a sequence without poses). For oracle
+            experiments only; nothing in training reads it.
+        frame_step_fixed: every sample uses the largest step that fits, ``frame_step_max`` inside the
+            sequence (for probes that want one known step), instead of a random one.
     """
 
     def __init__(
@@ -72,6 +77,8 @@ class TripletDataset(Dataset):
         cache: bool = True,
         frame_step_max: int = 1,
         pose_prior: bool = False,
+        frame_step_fixed: bool = False,
+        ground_truth_poses: bool = False,
     ):
         if frame_step_max < 1:
             raise ValueError(f"frame_step_max must be >= 1, got {frame_step_max}")
@@ -92,6 +99,8 @@ class TripletDataset(Dataset):
         self.num_keypoints = num_keypoints
         self.seed = seed
         self.frame_step_max = frame_step_max
+        self.frame_step_fixed = frame_step_fixed
+        self.ground_truth_poses = ground_truth_poses
         self.pose_prior = pose_prior
         self._prior_cache: dict = {}
         self.epoch = 0
@@ -132,6 +141,8 @@ class TripletDataset(Dataset):
         """The frame step of sample ``i`` (target ``t`` of a ``length``-frame sequence) this epoch."""
         if self.frame_step_max == 1:
             return 1
+        if self.frame_step_fixed:
+            return max(1, min(self.frame_step_max, t, length - 1 - t))
         # Its own stream, so the other per-sample draws stay those of a step-1 dataset.
         k = int(np.random.default_rng([self.seed, self.epoch, i, 1]).integers(1, self.frame_step_max + 1))
         return max(1, min(k, t, length - 1 - t))
@@ -177,6 +188,16 @@ class TripletDataset(Dataset):
             sample["pose_prior_valid"] = torch.tensor([p[1] for p in priors])
             sample["pose_prior_points"] = torch.stack([p[2] for p in priors])
             sample["pose_prior_weights"] = torch.stack([p[3] for p in priors])
+        if self.ground_truth_poses:
+            T = seq.world_from_camera
+            rows = [
+                torch.from_numpy(np.linalg.inv(T[t + self.offsets[f] * step]) @ T[t]).float()
+                if T is not None
+                else torch.eye(4)
+                for f in (1, 2)
+            ]
+            sample["pose_gt"] = torch.stack(rows)
+            sample["pose_gt_valid"] = torch.tensor([T is not None] * 2)
         # Always present, so that samples of sequences with and without depth collate into one batch.
         depth = np.zeros((self.height, self.width), np.float32)
         if seq.has_depth:

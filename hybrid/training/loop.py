@@ -9,6 +9,7 @@ import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,11 +123,13 @@ class Loop:
         resume_ckpt: dict | None,
         first_step: int = 0,
         stage: str = "",
+        on_step: Callable[[int], None] | None = None,
     ) -> int:
         """Train ``step_module`` from ``first_step`` (or the resumed step) to ``total_steps``.
 
         ``payload_fn()`` gives the model entries of a checkpoint. ``resume_ckpt`` restores the optimiser and
-        scheduler (when it was written in the same ``stage``), the torch RNG and the step.
+        scheduler (when it was written in the same ``stage``), the torch RNG and the step. ``on_step(n)`` runs
+        after step n's update and logs (e.g. a held-out evaluation); the module is back in train mode after.
         """
         cfg = self.cfg
         wrapped = step_module
@@ -211,13 +214,16 @@ class Loop:
                     done,
                     {
                         **step_module.log,
-                        "loss": float(loss),
+                        "loss": float(loss.detach()),
                         "lr": optim.param_groups[0]["lr"],
                         "epoch": epoch,
                     },
                 )
             if done % cfg.checkpoint_every == 0 or done == total_steps:
                 save(done)
+            if on_step is not None:
+                on_step(done)
+                step_module.train()
         bar.close()
         return done
 

@@ -6,7 +6,7 @@ families) with at least 0.5 mm of motion, prints the mean rotation error (degree
 the estimated and true translation directions, and for the PoseNet the correlation of its translation length
 with the true one (per-frame scale is free, so this only shows whether it tracks speed at all).
 
-    python benchmarks/two_view_pose.py [--steps 1 3] [--checkpoint CKPT] [--out ...json]
+    python -m experiments.two_view_pose [--steps 1 3] [--checkpoint CKPT] [--out ...json]
 """
 
 from __future__ import annotations
@@ -14,16 +14,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
+from experiments.common import add_output_argument, frames_tensor, held_out_sequences
 from geometry.trajectory import rotation_angle
 from geometry.two_view import relative_pose
-
-SEQUENCES = tuple((held_out_scene(i), seed) for i, seed in enumerate(HELD_OUT_SEEDS))
+from hybrid.checkpoint import load_checkpoint
+from hybrid.config import config_from_dict
+from hybrid.io import write_json
+from hybrid.models import load_student, load_teacher
 
 
 def errors(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:
@@ -33,35 +34,34 @@ def errors(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     return rot, math.degrees(math.acos(np.clip(cos, -1, 1)))
 
 
-def main() -> None:
+def load_pose_net(path: str) -> torch.nn.Module:
+    """The PoseNet of a student or a teacher checkpoint, in eval mode."""
+    ckpt = load_checkpoint(path)
+    if ckpt.get("kind") == "teacher":
+        return load_teacher(path, config_from_dict(ckpt["config"], path)).pose_net.eval()
+    return load_student(path).model.pose_net.eval()
+
+
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, nargs="+", default=[1, 3])
     p.add_argument("--size", type=int, nargs=2, default=[128, 96], metavar=("W", "H"))
     p.add_argument("--frames", type=int, default=24)
+    p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--checkpoint", help="also score this checkpoint's PoseNet (student or teacher)")
-    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "two_view_pose.json"))
-    args = p.parse_args()
-    torch.set_num_threads(2)
-    pose_net = None
-    if args.checkpoint:
-        from hybrid.checkpoint import load_checkpoint, load_state_strict
-        from hybrid.config import config_from_dict
-        from hybrid.train import build_student, build_teacher
-
-        ckpt = load_checkpoint(args.checkpoint)
-        cfg = config_from_dict(ckpt["config"], args.checkpoint)
-        net = build_teacher(cfg) if ckpt.get("kind") == "teacher" else build_student(cfg)
-        load_state_strict(net, ckpt["model"], args.checkpoint)
-        pose_net = net.eval().pose_net
+    add_output_argument(p, "two_view_pose")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    pose_net = load_pose_net(args.checkpoint) if args.checkpoint else None
+    sequences = held_out_sequences(tuple(args.size), args.frames, args.sequences)
     results = {}
     for k in args.steps:
         rows = {"two_view": [], "posenet": []}
         ok_count = total = 0
-        for scene, seed in SEQUENCES:
-            seq = render_sequence(scene=scene, frames=args.frames, size=tuple(args.size), seed=seed)
+        for seq in sequences:
             T = seq.world_from_camera
             if pose_net is not None:
-                ims = torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255
+                ims = frames_tensor(seq.images)
                 with torch.no_grad():
                     later_from_earlier = pose_net(ims[:-k], ims[k:]).double().numpy()
             for a in range(len(seq.images) - k):
@@ -92,12 +92,10 @@ def main() -> None:
                 res[name]["length_correlation"] = float(np.corrcoef(r[:, 2], r[:, 3])[0, 1])
         results[f"step{k}"] = res
         print(f"step {k}: {json.dumps(res)}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps({"size": args.size, "checkpoint": args.checkpoint, "results": results}, indent=2)
-    )
-    print(f"wrote {out}")
+    report = {"size": args.size, "checkpoint": args.checkpoint, "results": results}
+    write_json(args.out, report)
+    print(f"wrote {args.out}")
+    return report
 
 
 if __name__ == "__main__":

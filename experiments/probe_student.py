@@ -6,7 +6,8 @@ contrast stretched (median * (d / median)^k) and ground-truth depth at the stude
 student's own poses and with ground-truth poses scaled to the student's depth. If the loss barely moves with
 the depth under the student's poses but does under ground-truth poses, the poses are the bottleneck.
 
-    python scripts/probe_student.py runs/cpu/checkpoints/last.pt [--step 3]
+    python -m experiments.probe_student runs/cpu/checkpoints/last.pt [--step 3]
+        [--out experiments/results/probe_student.json]
 """
 
 from __future__ import annotations
@@ -17,19 +18,23 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from experiments.common import add_output_argument
 from hybrid.data.samples import TripletDataset
-from hybrid.reconstruct import load_model
-from hybrid.train import load_sequences
+from hybrid.data.sources import load_sequences
+from hybrid.io import write_json
+from hybrid.models import load_student
 from learning.patchmatch import patch_photometric_loss
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
     p.add_argument("--step", type=int, default=3, help="frame step of the probed samples")
-    args = p.parse_args()
-    torch.set_num_threads(2)
-    loaded = load_model(args.checkpoint)
+    p.add_argument("--samples", type=int, nargs="+", default=[6, 12, 18, 24, 36, 70, 80, 90])
+    add_output_argument(p, "probe_student")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    loaded = load_student(args.checkpoint)
     model, cfg = loaded.model, loaded.cfg
     cfg.data.synth_sequences = 2
     ds = TripletDataset(
@@ -41,18 +46,18 @@ def main() -> None:
         color_aug=False,
         num_keypoints=cfg.model.num_keypoints,
         frame_step_max=args.step,
+        frame_step_fixed=True,
     )
-    ds.frame_step = lambda i, t, n: max(1, min(args.step, t, n - 1 - t))  # always the full step
-    idx = [6, 12, 18, 24, 36, 70, 80, 90]
+    idx = [i for i in args.samples if i < len(ds)]
     batch = default_collate([ds[i] for i in idx])
     with torch.no_grad():
         poses = model.predict_poses(batch["images"], batch["offsets"])
-        sources, src_from_tgt, valid, zero_cv = model._cost_volume_inputs(batch, batch["images"], poses)
+        sources, src_from_tgt, valid, zero_cv = model.cost_volume_inputs(batch, batch["images"], poses)
         out = model.depth_net(batch["images"][:, 0], sources, src_from_tgt, batch["K"], valid, zero_cv)
         support = model.patchmatch(out["penultimate"], batch["keypoints_xy"])
         images = batch["images"]
         loss_sources = images[:, batch["loss_sources"][0]]
-        student_pose = model._loss_source_poses(batch, poses)
+        student_pose = model.loss_source_poses(batch, poses)
         depth = out["depth"]
         gt = batch["depth_gt"].clamp(min=1.0)
         med = depth.flatten(1).median(1).values.view(-1, 1, 1, 1)
@@ -73,6 +78,7 @@ def main() -> None:
         depths["ground truth"] = gt / gt_med * med
         eye = torch.eye(4).expand_as(student_pose)
         kp = (batch["keypoints_xy"], batch["keypoints_valid"], support)
+        rows = []
         print(f"{'poses':14s} {'depth':14s} {'kept':>5s} {'patch loss':>10s}")
         for pose_name, pose in (("student", student_pose), ("ground truth", gt_pose)):
             for depth_name, d in depths.items():
@@ -80,7 +86,13 @@ def main() -> None:
                 _, ident = patch_photometric_loss(images[:, 0], loss_sources, d, eye, batch["K"], *kp)
                 keep = (per > 0) & batch["keypoints_valid"] & (per < ident)
                 loss = float((per * keep).sum() / keep.sum().clamp(min=1))
-                print(f"{pose_name:14s} {depth_name:14s} {float(keep.float().mean()):5.2f} {loss:10.4f}")
+                kept = float(keep.float().mean())
+                rows.append({"poses": pose_name, "depth": depth_name, "kept": kept, "patch_loss": loss})
+                print(f"{pose_name:14s} {depth_name:14s} {kept:5.2f} {loss:10.4f}")
+    report = {"checkpoint": str(args.checkpoint), "step": args.step, "samples": idx, "rows": rows}
+    write_json(args.out, report)
+    print(f"wrote {args.out}")
+    return report
 
 
 if __name__ == "__main__":

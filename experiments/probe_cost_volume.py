@@ -7,39 +7,42 @@ It also prints the learned plane range, how much the cost varies across planes p
 bins), the PoseNet's translations to t-1 and t-2 against the (scaled) truth, and the log-depth spread of the
 student's and the teacher's depth relative to the truth's on one lumen and one surface frame.
 
-    python scripts/probe_cost_volume.py STUDENT_CKPT [--teacher TEACHER_CKPT]
+    python -m experiments.probe_cost_volume STUDENT_CKPT [--teacher TEACHER_CKPT] [--sequences 4] [--frames 20]
+        [--out experiments/results/probe_cost_volume.json]
 """
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
-from hybrid.metrics import evaluate_depth
-from hybrid.reconstruct import load_model
-from hybrid.train import load_teacher
+from experiments.common import add_output_argument, frames_tensor, held_out_sequences
+from geometry.synthetic import held_out_scene
+from hybrid.evaluation.depth import evaluate_depth
+from hybrid.io import write_json
+from hybrid.models import load_student, load_teacher
 
 
-def _frames(seq) -> torch.Tensor:
-    return torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255
-
-
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
     p.add_argument("--teacher")
-    p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args()
+    p.add_argument("--sequences", type=int, default=4)
+    p.add_argument("--frames", type=int, default=20)
+    add_output_argument(p, "probe_cost_volume")
+    args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    loaded = load_model(args.checkpoint)
+    loaded = load_student(args.checkpoint)
     model, cfg = loaded.model, loaded.cfg
-    teacher = load_teacher(Path(args.teacher), cfg, torch.device("cpu")) if args.teacher else None
+    teacher = load_teacher(args.teacher, cfg) if args.teacher else None
     size = (cfg.data.width, cfg.data.height)
     rng = model.depth_net.cost_volume.depth_range
+    report: dict = {
+        "checkpoint": str(args.checkpoint),
+        "plane_range_mm": [float(rng.d_min), float(rng.d_max)],
+    }
     print(f"learned plane range: {float(rng.d_min):.1f} - {float(rng.d_max):.1f} mm")
     variants = {
         "posenet poses": ([], []),
@@ -47,10 +50,10 @@ def main() -> None:
         "zero cost volume": ([], []),
     }
     spread = []
-    for i, seed in enumerate(HELD_OUT_SEEDS):
+    report["frames"] = []
+    for i, seq in enumerate(held_out_sequences(size, args.frames, args.sequences)):
         scene = held_out_scene(i)
-        seq = render_sequence(scene=scene, frames=20, size=size, seed=seed)
-        frames, K = _frames(seq), torch.from_numpy(seq.K).float()[None]
+        frames, K = frames_tensor(seq.images), torch.from_numpy(seq.K).float()[None]
         for t in range(2, len(frames)):
             target, sources = frames[t : t + 1], torch.stack([frames[t - 1], frames[t - 2]])[None]
             with torch.no_grad():
@@ -80,10 +83,19 @@ def main() -> None:
             for name, d in preds.items():
                 variants[name][0].append(gt_depth)
                 variants[name][1].append(d[0, 0].numpy())
-            if t == 6 and i < 2:
+            if t == min(6, len(frames) - 1) and i < 2:
                 cost = out["cost_volume"][0]
                 level = cost.mean(0)
                 rel = (cost.std(0) / level)[level > 0].flatten().numpy()
+                report["frames"].append(
+                    {
+                        "scene": scene,
+                        "frame": t,
+                        "cost_std_over_mean_p10_p50_p90": np.percentile(rel, [10, 50, 90]),
+                        "posenet_translation_t-1_t-2": posenet[0, :, :3, 3].numpy(),
+                        "true_translation_scaled": truth[0, :, :3, 3].numpy(),
+                    }
+                )
                 print(
                     f"{scene} frame {t}: cost std/mean over planes, 10/50/90th percentile "
                     f"{np.percentile(rel, [10, 50, 90]).round(4).tolist()}"
@@ -102,9 +114,12 @@ def main() -> None:
                 for name, d in named.items():
                     row[name] = (np.log(d[valid]).std() / ref, d[valid].min(), d[valid].max())
                 spread.append(row)
+    report["abs_rel"] = {}
     for name, (gts, preds) in variants.items():
         r = evaluate_depth(gts, preds, max_depth=150.0)["abs_rel"]
+        report["abs_rel"][name] = r
         print(f"student Abs Rel with the cost volume from {name}: {r['mean']:.4f}")
+    report["depth_spread"] = spread
     for row in spread:
         lo, hi = row["truth"]
         parts = [f"{row['scene']}: truth {lo:.1f}-{hi:.1f} mm"]
@@ -113,6 +128,10 @@ def main() -> None:
                 ratio, a, b = row[name]
                 parts.append(f"{name} log-depth spread {ratio:.2f} of the truth's, {a:.1f}-{b:.1f} mm")
         print("; ".join(parts))
+
+    write_json(args.out, report)
+    print(f"wrote {args.out}")
+    return report
 
 
 if __name__ == "__main__":

@@ -1,15 +1,17 @@
 """Print parameter counts of the project's networks (ResNet-18, encoders, DepthNet, PoseNet, teacher).
 
-Usage: ``python scripts/param_counts.py``. Reference: torchvision's resnet18 has 11,689,512 parameters
+Usage: ``python -m experiments.param_counts``. Reference: torchvision's resnet18 has 11,689,512 parameters
 (11,176,512 without its 1000-class fc).
 """
 
 from __future__ import annotations
 
-import importlib
-import sys
-
 import torch
+
+from learning.depth_net import DepthNet
+from learning.pose_net import PoseNet
+from learning.resnet import ResNetEncoder, resnet18
+from learning.teacher import AFTeacher
 
 
 def count(module: torch.nn.Module, trainable_only: bool = False) -> int:
@@ -17,11 +19,7 @@ def count(module: torch.nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-def main() -> int:
-    from learning.depth_net import DepthNet
-    from learning.pose_net import PoseNet
-    from learning.resnet import ResNetEncoder, resnet18
-
+def main(argv: list[str] | None = None) -> dict[str, int]:
     depth_net = DepthNet()
     pose_net = PoseNet()
     rows: list[tuple[str, torch.nn.Module]] = [
@@ -39,20 +37,16 @@ def main() -> int:
         ("PoseNet", pose_net),
         ("  pose decoder", pose_net.decoder),
     ]
-    try:
-        teacher_mod = importlib.import_module("learning.teacher")
-        teacher = teacher_mod.AFTeacher()
-    except Exception as exc:  # the teacher is optional here: report why it is missing
-        print(f"(teacher not counted: {type(exc).__name__}: {exc})", file=sys.stderr)
-    else:
-        rows.append(("AFTeacher (all branches)", teacher))
-        for name, child in teacher.named_children():
-            rows.append((f"  {name}", child))
+    teacher = AFTeacher()
+    rows.append(("AFTeacher (all branches)", teacher))
+    rows += [(f"  {name}", child) for name, child in teacher.named_children()]
     width = max(len(name) for name, _ in rows)
+    counts = {}
     for name, module in rows:
+        counts[name.strip()] = count(module)
         print(f"{name:<{width}}  {count(module):>12,}")
-    return 0
+    return counts
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

@@ -10,28 +10,26 @@ P2Net's), and the per-pixel SSIM+L1 loss with Monodepth2's auto-mask. The margin
 is the depth signal a network can learn from; this is the measurement behind the cpu preset's
 ``data.frame_step_max``.
 
-    python benchmarks/loss_landscape.py [--steps 1 3] [--size 128 96] [--frames 20]
-        [--out benchmarks/results/loss_landscape.json]
+    python -m experiments.loss_landscape [--steps 1 3] [--size 128 96] [--frames 20]
+        [--out experiments/results/loss_landscape.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from experiments.common import add_output_argument, frames_tensor, held_out_sequences
 from geometry.keypoints import select_keypoints
-from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
+from geometry.synthetic import held_out_scene
 from geometry.warp import warp_image
+from hybrid.io import write_json
 from learning.losses import min_reprojection_loss
 from learning.patchmatch import patch_photometric_loss, support_pixels
-
-SEQUENCES = tuple((held_out_scene(i), seed) for i, seed in enumerate(HELD_OUT_SEEDS))
 
 
 def variants(gt: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -47,20 +45,21 @@ def variants(gt: torch.Tensor) -> dict[str, torch.Tensor]:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, nargs="+", default=[1, 3])
     p.add_argument("--size", type=int, nargs=2, default=[128, 96], metavar=("W", "H"))
     p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--keypoints", type=int, default=384)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "loss_landscape.json"))
-    args = p.parse_args()
+    add_output_argument(p, "loss_landscape")
+    args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     acc: dict = {}
-    for scene, seed in tqdm(SEQUENCES, desc="sequences"):
-        seq = render_sequence(scene=scene, frames=args.frames, size=tuple(args.size), seed=seed)
-        images = torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255
+    sequences = held_out_sequences(tuple(args.size), args.frames, args.sequences)
+    for i, seq in enumerate(tqdm(sequences, desc="sequences")):
+        scene = held_out_scene(i)
+        images = frames_tensor(seq.images)
         depths = torch.from_numpy(seq.depths)[:, None].float().clamp(min=1.0)
         world_from_cam = torch.from_numpy(seq.world_from_camera).double()
         K = torch.from_numpy(seq.K).float()[None]
@@ -110,10 +109,10 @@ def main() -> None:
                 gt = by_variant["gt"]
                 margins = "  ".join(f"{n} {v - gt:+.5f}" for n, v in by_variant.items() if n != "gt")
                 print(f"{scene:8s} {step:6s} {loss_name:15s} gt {gt:.5f}  margins: {margins}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"size": args.size, "frames": args.frames, "results": results}, indent=2))
-    print(f"wrote {out}")
+    report = {"size": args.size, "frames": args.frames, "results": results}
+    write_json(args.out, report)
+    print(f"wrote {args.out}")
+    return report
 
 
 if __name__ == "__main__":

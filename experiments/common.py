@@ -1,0 +1,37 @@
+"""What the experiments share: the held-out synthetic sequences, frames as tensors, the results folder."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geometry.synthetic import HELD_OUT_SEEDS, SyntheticSequence, held_out_scene, render_sequence
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def held_out_sequences(
+    size: tuple[int, int], frames: int, count: int = len(HELD_OUT_SEEDS)
+) -> list[SyntheticSequence]:
+    """The first ``count`` held-out sequences (``geometry.synthetic.HELD_OUT_SEEDS``, lumen and surface
+    alternating) at ``size`` (W, H), ``frames`` frames each."""
+    if not 1 <= count <= len(HELD_OUT_SEEDS):
+        raise ValueError(f"there are {len(HELD_OUT_SEEDS)} held-out sequences, asked for {count}")
+    return [
+        render_sequence(scene=held_out_scene(i), frames=frames, size=size, seed=seed)
+        for i, seed in enumerate(HELD_OUT_SEEDS[:count])
+    ]
+
+
+def frames_tensor(images: np.ndarray) -> torch.Tensor:
+    """RGB uint8 ``N,H,W,3`` -> float ``N,3,H,W`` in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255
+
+
+def add_output_argument(parser: argparse.ArgumentParser, name: str) -> None:
+    """``--out`` (default ``experiments/results/NAME.json``) and ``--threads``."""
+    parser.add_argument("--out", type=Path, default=RESULTS / f"{name}.json", help="results JSON")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")

@@ -1,0 +1,71 @@
+"""Training samples against the batch contract of learning.batch, and a batch that mixes sequences with and
+without ground-truth depth."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.utils.data import default_collate
+
+from geometry.synthetic import render_sequence
+from hybrid.config import make_config
+from hybrid.data.samples import TripletDataset
+from hybrid.data.sequence import Sequence
+from hybrid.models import build_student, loss_weights
+from learning.batch import ALWAYS_PRESENT, KEYPOINT_KEYS, POSE_PRIOR_KEYS, check_batch
+
+
+@pytest.fixture(scope="module")
+def sequences():
+    r = render_sequence(scene="lumen", frames=6, size=(64, 64), seed=3)
+    with_depth = Sequence(
+        images=r.images, K=r.K, depths=r.depths, world_from_camera=r.world_from_camera, name="with depth"
+    )
+    without = Sequence(images=r.images[::-1].copy(), K=r.K, name="a user's video, no depth")
+    return with_depth, without
+
+
+def test_samples_and_batches_keep_the_contract(sequences):
+    ds = TripletDataset(list(sequences), 64, 64, num_keypoints=32, pose_prior=True, ground_truth_poses=True)
+    sample = ds[0]
+    every = ALWAYS_PRESENT + KEYPOINT_KEYS + POSE_PRIOR_KEYS + ("pose_gt", "pose_gt_valid")
+    check_batch(sample, require=every, batched=False)
+    check_batch(default_collate([ds[i] for i in range(3)]), require=every)
+
+
+def test_a_batch_mixing_depth_and_no_depth_collates_and_trains_one_step(sequences):
+    cfg = make_config("smoke", overrides=["loss.cross_teaching=0"])
+    ds = TripletDataset(list(sequences), 64, 64, num_keypoints=cfg.model.num_keypoints, seed=1)
+    first_of_each = [i for i, (s, _) in enumerate(ds.index) if s == 0][:1] + [
+        i for i, (s, _) in enumerate(ds.index) if s == 1
+    ][:1]
+    batch = default_collate([ds[i] for i in first_of_each])
+    assert batch["depth_gt"].shape == (2, 1, 64, 64)
+    assert batch["depth_gt_valid"][0].any() and not batch["depth_gt_valid"][1].any()
+    assert torch.equal(batch["depth_gt"][1], torch.zeros(1, 64, 64))
+    torch.manual_seed(0)
+    model = build_student(cfg).train()
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    optim = torch.optim.Adam(model.parameters(), lr=1e-3)
+    total, log, _ = model.training_losses(batch, None, loss_weights(cfg))
+    assert torch.isfinite(total) and "cross_teaching" not in log
+    total.backward()
+    optim.step()
+    moved = [n for n, p in model.named_parameters() if not torch.equal(p, before[n])]
+    assert any(n.startswith("depth_net.") for n in moved) and any(n.startswith("pose_net.") for n in moved)
+
+
+def test_check_batch_names_what_breaks_the_contract(sequences):
+    batch = default_collate([TripletDataset([sequences[0]], 64, 64, num_keypoints=16)[i] for i in (0, 1)])
+    check_batch(batch)
+    cases = [
+        ({**batch, "imgs": batch["images"]}, "unknown keys"),
+        ({k: v for k, v in batch.items() if k != "K"}, "lacks \\['K'\\]"),
+        ({**batch, "K": batch["K"][:1]}, "B = 1"),
+        ({**batch, "mask": batch["mask"][:, 0]}, "must be B,1,H,W"),
+        ({**batch, "lookup_valid": batch["lookup_valid"].float()}, "bool"),
+        ({**batch, "depth_gt": batch["depth_gt"][..., :32]}, "W = 32"),
+    ]
+    for broken, message in cases:
+        with pytest.raises(ValueError, match=message):
+            check_batch(broken)
