@@ -171,7 +171,9 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     # No step checkpoints: the oracle only keeps its curve (the loop still writes the last one, in a temp dir).
     cfg = make_config(args.preset, overrides=[f"checkpoint_every={10**9}", "log_every=50", *args.overrides])
-    held_out = held_out_sequences((cfg.data.width, cfg.data.height), args.held_out_frames, args.held_out_sequences)
+    held_out = held_out_sequences(
+        (cfg.data.width, cfg.data.height), args.held_out_frames, args.held_out_sequences
+    )
     results = {"preset": args.preset, "overrides": args.overrides, "steps": args.steps, "modes": {}}
     for mode in args.modes:
         t0 = time.time()

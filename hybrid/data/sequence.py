@@ -1,13 +1,6 @@
 """The in-memory sequence: frames (lazy), intrinsics, depth, poses and field-of-view mask.
 
-The plain sequence folder is the project's own format (the synthetic generator writes it)::
-
-    images/000000.png ...  RGB frames, PNG or JPEG, in natural name order (frame2 before frame10);
-                           frames directly in the folder are accepted too
-    intrinsics.txt         3x3 K in pixels of the images, pixel centres at integer coordinates (optional)
-    depth/000000.npy ...   float32 H,W depth in mm, or 16-bit PNG in mm; 0 means no measurement (optional)
-    poses.txt              TUM "t tx ty tz qx qy qz qw", world_from_camera, one line per image (optional)
-    mask.png               field of view, nonzero = valid (optional)
+Readers of the formats on disk: ``hybrid.data.readers``; the writer: ``hybrid.data.writer``.
 
 A ``Sequence`` reads its frames lazily. ``resized`` / ``cropped`` / ``cropped_to_mask`` return new sequences
 whose frames, depth, mask and K all describe the same transformed pixels. Every problem with the input raises

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 import torch
@@ -15,10 +16,12 @@ from experiments import (
     pose_oracle,
     probe_cost_volume,
     probe_student,
+    readme_figure,
     two_view_pose,
 )
 from hybrid.checkpoint import save_checkpoint
 from hybrid.config import config_to_dict, make_config
+from hybrid.data.synthetic import generate_sequence
 from hybrid.models import build_student, build_teacher
 
 
@@ -147,3 +150,14 @@ def test_param_counts():
     counts = param_counts.main([])
     assert counts["ResNet-18 (with fc, torchvision: 11,689,512)"] == 11_689_512
     assert counts["DepthNet"] == 14_421_460
+
+
+def test_readme_figure_on_a_round_field_of_view(checkpoints, tmp_path):
+    student, _ = checkpoints
+    seq = tmp_path / "seq"
+    generate_sequence(seq, scene="lumen", frames=5, size=(96, 64), seed=2, fov_mask=True)
+    out = tmp_path / "figure.png"
+    args = ["--checkpoint", str(student), "--sequence", str(seq), "--max-frames", "5", "--frame", "3"]
+    assert readme_figure.main(args + ["--out", str(out)]) == out
+    image = plt.imread(out)
+    assert image.shape[1] > 3 * image.shape[0] and image.std() > 0.05  # four panels, not blank
