@@ -23,11 +23,11 @@ demo: $(STAMP)
 
 ## make test: the whole test suite (notebooks included); CI runs exactly this
 test: $(STAMP)
-	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) -q --durations=15
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) --dist worksteal -q --durations=15
 
 ## make test-fast: the suite without the tests marked slow (for development; CI runs `make test`)
 test-fast: $(STAMP)
-	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) -q -m "not slow"
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -n $(JOBS) --dist worksteal -q -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check geometry learning hybrid tests benchmarks experiments

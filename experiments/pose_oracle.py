@@ -40,6 +40,7 @@ from hybrid.evaluation.depth import evaluate_depth
 from hybrid.io import write_json
 from hybrid.models import build_teacher
 from hybrid.training.loop import Dist, Loop
+from learning.batch import POSE_PRIOR_KEYS
 from learning.losses import min_reprojection_loss, scale_band_loss, smoothness_loss
 
 MODES = ("supervised", "gt_pose", "two_view_gt_length", "two_view_fitted")
@@ -75,7 +76,7 @@ class OracleStep(nn.Module):
             poses = batch["pose_prior"].clone()
             poses[..., :3, 3] *= batch["pose_gt"][..., :3, 3].norm(dim=-1, keepdim=True)
             return poses, batch["pose_gt_valid"]
-        keys = ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
+        keys = POSE_PRIOR_KEYS
         return fitted_priors(depth.detach(), *(batch[k] for k in keys), batch["K"])
 
     def forward(self, batch: dict) -> torch.Tensor:

@@ -46,6 +46,7 @@ from geometry.photometric import edge_aware_smoothness, photometric_error
 from geometry.two_view import fitted_priors
 from geometry.warp import warp_image
 from learning import defaults
+from learning.batch import POSE_PRIOR_KEYS
 from learning.depth_net import disp_to_depth, init_disparity_bias
 from learning.flow import (
     AppearanceFlowNet,
@@ -368,7 +369,7 @@ class AFTeacher(nn.Module):
         use_prior = self.pose_source != "posenet"
         predicted = []
         if use_prior:  # the same depth map fixes every source's length, so fit them all at once
-            keys = ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
+            keys = POSE_PRIOR_KEYS
             fitted, trusted = fitted_priors(outputs[("depth", self.scales[0])], *(prior[k] for k in keys), K)
         for v in range(V):
             source = sources[:, v]

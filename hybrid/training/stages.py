@@ -15,6 +15,7 @@ from hybrid.config import TrainConfig
 from hybrid.errors import TrainingError
 from hybrid.models import build_student, build_teacher, loss_weights
 from hybrid.training.loop import Loop, total_steps
+from learning.batch import POSE_PRIOR_KEYS
 from learning.losses import LossWeights
 from learning.model import MultiFrameDepthModel
 from learning.teacher import AFTeacher
@@ -39,10 +40,9 @@ class StudentStep(nn.Module):
         return total
 
 
-_PRIOR_KEYS = ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
-
-
 class TeacherStep(nn.Module):
+    """forward(batch) -> the teacher's loss in its current ``stage`` ("flow" or "depth")."""
+
     def __init__(self, teacher: AFTeacher):
         super().__init__()
         self.teacher = teacher
@@ -55,7 +55,7 @@ class TeacherStep(nn.Module):
         offsets = batch["offsets"][0, src]
         prior = None
         if "pose_prior" in batch:  # the batch's two-view poses of the loss sources (TripletDataset order)
-            prior = {k: batch[k] for k in _PRIOR_KEYS}
+            prior = {k: batch[k] for k in POSE_PRIOR_KEYS}
         total, self.log = self.teacher.teacher_losses(
             images[:, 0], images[:, src], offsets, batch["K"], self.stage, batch["mask"], prior
         )

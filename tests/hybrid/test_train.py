@@ -4,7 +4,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,101 +35,6 @@ def _run(args, timeout=600):
 def _losses(run_dir: Path, stage: str) -> dict[int, float]:
     rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
     return {r["step"]: r["loss"] for r in rows if r["stage"] == stage}
-
-
-def _fixed_batch(cfg):
-    ds = TripletDataset(
-        load_sequences(["synthetic"], cfg),
-        cfg.data.width,
-        cfg.data.height,
-        num_keypoints=cfg.model.num_keypoints,
-        static_prob=0.0,
-        zero_cv_prob=0.0,
-        color_aug=False,
-    )
-    return torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
-
-
-@pytest.mark.slow
-def test_smoke_preset_learns(tmp_path):
-    out = tmp_path / "run"
-    t0 = time.perf_counter()
-    res = _run(
-        ["--preset", "smoke", "--data", "synthetic", "--out", str(out), "--set", "model.pose_init=teacher"]
-    )
-    elapsed = time.perf_counter() - t0
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert elapsed < 300, f"smoke run took {elapsed:.0f} s"
-    for name in (
-        "config.toml",
-        "summary.json",
-        "log.jsonl",
-        "checkpoints/last.pt",
-        "checkpoints/teacher_last.pt",
-    ):
-        assert (out / name).exists(), name
-    assert list((out / "tb").glob("events.out.tfevents.*")), "no TensorBoard event file"
-    ckpt = load_checkpoint(out / "checkpoints" / "last.pt", kind="student")
-    assert ckpt["step"] == 10 and len(ckpt["depth_range"]) == 2
-    # The photometric (patch) term on one fixed batch: trained weights beat the untrained initialisation.
-    cfg = make_config("smoke")
-    batch = _fixed_batch(cfg)
-    torch.manual_seed(123)
-    untrained = build_student(cfg).eval()
-    trained = build_student(cfg).eval()
-    trained.load_state_dict(ckpt["model"])
-    with torch.no_grad():
-        before = untrained.photometric_term(
-            batch, untrained(*_inputs(untrained, batch)), _poses(untrained, batch)
-        )
-        after = trained.photometric_term(batch, trained(*_inputs(trained, batch)), _poses(trained, batch))
-    assert after < 0.9 * before, (float(before), float(after))
-    # model.pose_init=teacher: the student's PoseNet started from the teacher's and moved little from it.
-    teacher = load_checkpoint(out / "checkpoints" / "teacher_last.pt", kind="teacher")["model"]
-    keys = [
-        k
-        for k in ckpt["model"]
-        if k.startswith("pose_net.") and ckpt["model"][k].is_floating_point() and "running_" not in k
-    ]  # weights only: BatchNorm statistics move fast and say nothing about the initialisation
-
-    def dist(state):
-        return sum(float((state[k] - teacher[k]).square().sum()) for k in keys) ** 0.5
-
-    assert dist(ckpt["model"]) < 0.5 * dist(untrained.state_dict())
-
-
-@pytest.mark.slow
-def test_two_view_pose_options_train_end_to_end(tmp_path):
-    """The cpu preset's classical-pose options through the CLI: teacher warps with two-view poses (untrusted
-    pairs dropped), student warps with the fitted length; both stages log their pose terms."""
-    out = tmp_path / "run"
-    sets = [
-        "teacher.pose_source=two_view_drop",
-        "teacher.frame_step_max=2",
-        "data.frame_step_max=2",
-        "loss.pose_prior=1.0",
-        "loss.pose_prior_in_photometric=true",
-    ]
-    res = _run(
-        ["--preset", "smoke", "--data", "synthetic", "--out", str(out)]
-        + [a for s in sets for a in ("--set", s)]
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    depth_rows = [r for r in rows if r["stage"] == "teacher:depth"]
-    student_rows = [r for r in rows if r["stage"].startswith("student")]
-    assert depth_rows and all(np.isfinite(r["pose_fit"]) and 0 <= r["trusted_pairs"] <= 1 for r in depth_rows)
-    assert student_rows and all(np.isfinite(r["pose_prior"]) for r in student_rows)
-
-
-def _poses(model, batch):
-    return model.predict_poses(batch["images"], batch["offsets"])
-
-
-def _inputs(model, batch):
-    poses = _poses(model, batch)
-    sources, src_from_tgt, valid, zero = model.cost_volume_inputs(batch, batch["images"], poses)
-    return batch["images"][:, 0], sources, src_from_tgt, batch["K"], valid, zero
 
 
 @pytest.mark.slow

@@ -9,15 +9,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from learning.teacher import (
-    AFTeacher,
+from learning.batch import POSE_PRIOR_KEYS
+from learning.flow import (
     FlowNet,
-    TeacherLossWeights,
     appearance_smoothness,
     field_smoothness,
     flow_occlusion_mask,
     warp_with_flow,
 )
+from learning.teacher import AFTeacher, TeacherLossWeights
 
 torch.set_num_threads(1)
 
@@ -334,9 +334,7 @@ def prior_batch() -> dict:
 
 
 def _prior_losses(t: AFTeacher, batch: dict) -> dict:
-    prior = {
-        k: batch[k] for k in ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
-    }
+    prior = {k: batch[k] for k in POSE_PRIOR_KEYS}
     images = batch["images"]
     _, terms = t.teacher_losses(
         images[:, 0], images[:, 1:3], (-1, 1), batch["K"], "depth", batch["mask"], prior
@@ -356,7 +354,9 @@ def test_two_view_pose_source_warps_with_the_fitted_prior_not_the_posenet(prior_
     after = {src: _prior_losses(t, prior_batch) for src, t in teachers.items()}
     # Every pair is trusted: the warp ignores the PoseNet, whose distance to the fitted pose is a loss term.
     assert before["two_view_drop"]["trusted_pairs"] == 1.0
-    assert after["two_view_drop"]["reprojection"] == pytest.approx(before["two_view_drop"]["reprojection"], rel=1e-5)
+    assert after["two_view_drop"]["reprojection"] == pytest.approx(
+        before["two_view_drop"]["reprojection"], rel=1e-5
+    )
     assert after["two_view_drop"]["pose_fit"] != pytest.approx(before["two_view_drop"]["pose_fit"], rel=1e-3)
     assert after["posenet"]["reprojection"] != pytest.approx(before["posenet"]["reprojection"], rel=1e-3)
     assert "pose_fit" not in before["posenet"]

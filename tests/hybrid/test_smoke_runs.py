@@ -1,0 +1,161 @@
+"""The two smoke training runs through the command line: their first steps' losses are pinned, and what each
+run must show is checked on the same run (one training per run keeps the suite short).
+
+- ``smoke``: the preset as it is. Besides the pin: the run folder's files, and trained weights beat the
+  untrained initialisation on the photometric term of a fixed batch.
+- ``smoke_with_cpu_departures``: the smoke preset with the ``cpu`` preset's departures from the paper
+  (classical two-view poses in teacher and student, fitted length, pose prior, wider frame steps, PoseNet
+  from the teacher, cross-teaching 0.5): the end-to-end test of those options. Besides the pin: the
+  student's PoseNet started from the teacher's and moved little from it.
+
+The pin: every logged term of every step (teacher flow, teacher depth, student) equals the value recorded
+before the restructuring of issue 10; a change of what a step computes fails here. Record anew only for a
+change of behaviour that is meant, and say so in the commit:
+
+    PIN_LOSSES_WRITE=1 OMP_NUM_THREADS=1 python -m pytest tests/hybrid/test_smoke_runs.py
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from hybrid.checkpoint import load_checkpoint
+from hybrid.config import make_config
+from hybrid.data.samples import TripletDataset
+from hybrid.data.sources import load_sequences
+from hybrid.models import build_student
+
+REPO = Path(__file__).resolve().parents[2]
+PINNED = Path(__file__).with_name("data") / "pinned_losses.json"
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+
+RUNS = {
+    "smoke": ["--set", "loss.scale_band=0.1"],
+    "smoke_with_cpu_departures": [
+        "--set",
+        "loss.scale_band=0.1",
+        "--set",
+        "teacher.pose_source=two_view_drop",
+        "--set",
+        "teacher.frame_step_max=2",
+        "--set",
+        "data.frame_step_max=2",
+        "--set",
+        "loss.pose_prior=1.0",
+        "--set",
+        "loss.pose_prior_in_photometric=true",
+        "--set",
+        "loss.cross_teaching=0.5",
+        "--set",
+        "model.pose_init=teacher",
+        "--set",
+        "optim.max_steps=6",
+    ],
+}
+IGNORED = {"lr", "epoch", "stage", "step"}
+
+
+def _logged(run_dir: Path) -> dict[str, dict[str, float]]:
+    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    out: dict[str, dict[str, float]] = {}
+    for r in rows:
+        key = f"{r['stage']}@{r['step']}"
+        out[key] = {k: v for k, v in r.items() if k not in IGNORED and isinstance(v, int | float)}
+    return out
+
+
+def _train(run_dir: Path, extra: list[str]) -> None:
+    cmd = [sys.executable, "-m", "hybrid.train", "--preset", "smoke", "--data", "synthetic"]
+    cmd += ["--out", str(run_dir), "--set", "log_every=1", *extra]
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert time.perf_counter() - t0 < 300, "a smoke run took over 5 minutes"
+
+
+def _check_pinned(name: str, run_dir: Path) -> None:
+    got = _logged(run_dir)
+    if os.environ.get("PIN_LOSSES_WRITE") == "1":
+        data = json.loads(PINNED.read_text()) if PINNED.exists() else {}
+        data[name] = got
+        PINNED.parent.mkdir(exist_ok=True)
+        PINNED.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+        pytest.skip(f"recorded {name} into {PINNED}")
+    want = json.loads(PINNED.read_text())[name]
+    assert sorted(got) == sorted(want), "different stages or steps were logged"
+    for key, terms in want.items():
+        assert sorted(got[key]) == sorted(terms), (key, "different terms were logged")
+        for term, value in terms.items():
+            assert got[key][term] == pytest.approx(value, rel=2e-4, abs=1e-6), (key, term, got[key], terms)
+
+
+def _photometric(model, batch) -> torch.Tensor:
+    poses = model.predict_poses(batch["images"], batch["offsets"])
+    sources, src_from_tgt, valid, zero = model.cost_volume_inputs(batch, batch["images"], poses)
+    outputs = model(batch["images"][:, 0], sources, src_from_tgt, batch["K"], valid, zero)
+    return model.photometric_term(batch, outputs, poses)
+
+
+def _check_learns(run_dir: Path) -> None:
+    for name in (
+        "config.toml",
+        "summary.json",
+        "log.jsonl",
+        "checkpoints/last.pt",
+        "checkpoints/teacher_last.pt",
+    ):
+        assert (run_dir / name).exists(), name
+    assert list((run_dir / "tb").glob("events.out.tfevents.*")), "no TensorBoard event file"
+    ckpt = load_checkpoint(run_dir / "checkpoints" / "last.pt", kind="student")
+    assert ckpt["step"] == 10 and len(ckpt["depth_range"]) == 2
+    cfg = make_config("smoke")
+    ds = TripletDataset(
+        load_sequences(["synthetic"], cfg),
+        cfg.data.width,
+        cfg.data.height,
+        num_keypoints=cfg.model.num_keypoints,
+        static_prob=0.0,
+        zero_cv_prob=0.0,
+        color_aug=False,
+    )
+    batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
+    torch.manual_seed(123)
+    untrained, trained = build_student(cfg).eval(), build_student(cfg).eval()
+    trained.load_state_dict(ckpt["model"])
+    with torch.no_grad():
+        before, after = _photometric(untrained, batch), _photometric(trained, batch)
+    assert after < 0.9 * before, (float(before), float(after))
+
+
+def _check_pose_net_starts_from_the_teacher(run_dir: Path) -> None:
+    ckpt = load_checkpoint(run_dir / "checkpoints" / "last.pt", kind="student")["model"]
+    teacher = load_checkpoint(run_dir / "checkpoints" / "teacher_last.pt", kind="teacher")["model"]
+    # weights only: BatchNorm statistics move fast and say nothing about the initialisation
+    keys = [
+        k for k in ckpt if k.startswith("pose_net.") and ckpt[k].is_floating_point() and "running_" not in k
+    ]
+    torch.manual_seed(123)
+    untrained = build_student(make_config("smoke")).state_dict()
+
+    def dist(state):
+        return sum(float((state[k] - teacher[k]).square().sum()) for k in keys) ** 0.5
+
+    assert dist(ckpt) < 0.5 * dist(untrained)
+
+
+CHECKS = {"smoke": _check_learns, "smoke_with_cpu_departures": _check_pose_net_starts_from_the_teacher}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(RUNS))
+def test_smoke_run_is_pinned_and_does_what_it_must(tmp_path, name):
+    run_dir = tmp_path / name
+    _train(run_dir, RUNS[name])
+    CHECKS[name](run_dir)
+    _check_pinned(name, run_dir)
