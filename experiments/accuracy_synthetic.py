@@ -38,7 +38,7 @@ def predict(model, seq, num_sources: int) -> list[np.ndarray]:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
-    p.add_argument("--teacher", help="also score this single-frame teacher checkpoint (teacher_last.pt)")
+    p.add_argument("--teacher", help="also score this single-frame teacher checkpoint (teacher.pt)")
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--lookup-frames", type=int, default=2, help="cached previous frames per target (V - 1)")

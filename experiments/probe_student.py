@@ -6,7 +6,7 @@ contrast stretched (median * (d / median)^k) and ground-truth depth at the stude
 student's own poses and with ground-truth poses scaled to the student's depth. If the loss barely moves with
 the depth under the student's poses but does under ground-truth poses, the poses are the bottleneck.
 
-    python -m experiments.probe_student runs/cpu/checkpoints/last.pt [--step 3]
+    python -m experiments.probe_student runs/cpu/checkpoints/student.pt [--step 3]
         [--out experiments/results/probe_student.json]
 """
 

@@ -2,7 +2,7 @@
 from one ``hybrid.reconstruct`` run (by default on the first frames of the real sinus sequence in
 ``../shared``).
 
-    python -m experiments.readme_figure --checkpoint runs/cpu/checkpoints/last.pt
+    python -m experiments.readme_figure --checkpoint runs/cpu/checkpoints/student.pt
         [--sequence ../shared/data/sinus-liu-seg13] [--max-frames 20] [--out docs/images/sinus_reconstruction.png]
 """
 

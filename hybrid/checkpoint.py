@@ -33,14 +33,17 @@ def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | os.PathLike, kind: str | None = None, map_location: str = "cpu") -> dict:
+def load_checkpoint(
+    path: str | os.PathLike, kind: str | None = None, map_location: str = "cpu", mmap: bool = False
+) -> dict:
     """Load a checkpoint with ``weights_only=True``; check its format version and (when given) its ``kind``
-    ("student" or "teacher"). Raises CheckpointError naming the file and what is wrong."""
+    ("student" or "teacher"). ``mmap`` maps the tensors instead of reading them (to look at the metadata of a
+    large file). Raises CheckpointError naming the file and what is wrong."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        ckpt = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as e:  # noqa: BLE001 (torch raises many types for a bad file)
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
     if not isinstance(ckpt, dict) or "format_version" not in ckpt or "model" not in ckpt:

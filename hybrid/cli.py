@@ -1,7 +1,9 @@
 """What every ``python -m hybrid.X`` command shares: logging set-up, argument types, and one error exit.
 
 A command parses its arguments, then hands its body to :func:`run_command`, which turns any
-:class:`hybrid.errors.HybridError` into one line ``error: ...`` on stderr and exit status 2.
+:class:`hybrid.errors.HybridError`, and any operating-system error (a read-only or full disk), into one line
+``error: ...`` on stderr and exit status 2, and Ctrl-C into one line and exit status 130. Partial outputs
+are removed by the writers themselves (``hybrid.outputs``), and training keeps its last checkpoint.
 """
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ from collections.abc import Callable
 
 from hybrid.errors import HybridError
 
-__all__ = ["run_command", "setup_logging", "size_argument"]
+__all__ = ["run_command", "setup_logging", "size_argument", "EXIT_USER_ERROR", "EXIT_INTERRUPTED"]
 
 EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 
 
 def setup_logging(quiet: bool = False) -> None:
@@ -25,13 +28,23 @@ def setup_logging(quiet: bool = False) -> None:
     )
 
 
-def run_command(body: Callable[[], int | None]) -> int:
-    """Run a command's body; a ``HybridError`` becomes ``error: <message>`` on stderr and exit status 2."""
+def run_command(
+    body: Callable[[], int | None], interrupted: str = "nothing incomplete was left behind"
+) -> int:
+    """Run a command's body: a ``HybridError`` or ``OSError`` becomes ``error: <message>`` on stderr and exit
+    status 2; Ctrl-C becomes ``interrupted: <interrupted>`` and exit status 130."""
     try:
         return int(body() or 0)
     except HybridError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except OSError as e:
+        where = f": {e.filename}" if e.filename else ""
+        print(f"error: {e.strerror or e}{where}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print(f"interrupted: {interrupted}", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 def size_argument(multiple: int = 1, lo: int = 1, hi: int = 1 << 16) -> Callable[[str], tuple[int, int]]:

@@ -146,7 +146,7 @@ class TrainConfig:
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     log_every: int = 50
     checkpoint_every: int = 1000
-    keep_last: int = 3
+    keep_last: int = 3  # weights-only step snapshots kept per stage (0 = none; the latest weights always are)
 
 
 def _paper() -> TrainConfig:
@@ -184,7 +184,7 @@ def _smoke() -> TrainConfig:
     cfg.loss = LossConfig(scale_band=0.1)
     cfg.optim = OptimConfig(lr=1e-3, batch_size=2, epochs=1000, max_steps=10, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(flow_max_steps=3, depth_max_steps=3, lr=1e-3, batch_size=2, scale_band=0.1)
-    cfg.log_every, cfg.checkpoint_every, cfg.keep_last = 1, 5, 2
+    cfg.log_every, cfg.checkpoint_every, cfg.keep_last = 1, 5, 0
     return cfg
 
 

@@ -3,7 +3,7 @@
 1. Renders a synthetic endoscopy sequence with ground truth (a colon-like lumen by default) into
    ``OUT/sequence``, with a report of its frames, depth and trajectory.
 2. Trains the model on that sequence for a few steps (teacher then student, at 128x96), unless
-   ``--checkpoint`` names a trained student (e.g. ``runs/cpu/checkpoints/last.pt`` from the ``cpu`` preset).
+   ``--checkpoint`` names a trained student (e.g. ``runs/cpu/checkpoints/student.pt`` from the ``cpu`` preset).
    A few steps only show the pipeline working; they do not give good depth.
 3. Reconstructs the sequence with the multi-frame model (depth maps, poses refined by gtsam, fused point
    cloud, COLMAP model).
@@ -41,13 +41,34 @@ DEMO_TRAINING = [
 ]
 
 
+EXAMPLES = """examples:
+  python -m hybrid.demo
+  python -m hybrid.demo --checkpoint runs/cpu/checkpoints/student.pt --scene surface --frames 40
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hybrid.demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=Path("demo_out"))
-    p.add_argument("--scene", choices=["lumen", "surface"], default="lumen")
-    p.add_argument("--frames", type=int, default=24)
-    p.add_argument("--size", type=size_argument(lo=32, hi=4096), default=(320, 256))
-    p.add_argument("--seed", type=int, default=7)
+    p = argparse.ArgumentParser(
+        prog="python -m hybrid.demo",
+        description=__doc__.split("\n\n")[0],
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("demo_out"), help="everything goes here (default demo_out)"
+    )
+    p.add_argument(
+        "--scene", choices=["lumen", "surface"], default="lumen", help="scene family (default lumen)"
+    )
+    p.add_argument("--frames", type=int, default=24, help="frames to render (default 24)")
+    p.add_argument(
+        "--size",
+        type=size_argument(lo=32, hi=4096),
+        default=(320, 256),
+        metavar="WxH",
+        help="default 320x256",
+    )
+    p.add_argument("--seed", type=int, default=7, help="the sequence's seed (default 7)")
     p.add_argument(
         "--checkpoint", type=Path, help="a trained student checkpoint (default: train one briefly)"
     )
@@ -86,7 +107,7 @@ def run_demo(args: argparse.Namespace) -> int:
             f"teacher.depth_max_steps={max(1, steps // 2)}",
         ]
         run_training(TrainOptions(data=[str(seq_dir)], out=run, preset="smoke", overrides=overrides))
-        checkpoint = run / "checkpoints" / "last.pt"
+        checkpoint = run / "checkpoints" / "student.pt"
     recon = out / "reconstruction"
     info = reconstruct(ReconstructOptions(sequence=seq_dir, out=recon, checkpoint=checkpoint, overwrite=True))
     print(f"wrote {info['out']}")

@@ -17,6 +17,7 @@ __all__ = [
     "ReconstructionError",
     "EvaluationError",
     "DeviceError",
+    "OutputError",
 ]
 
 
@@ -50,3 +51,8 @@ class EvaluationError(HybridError, RuntimeError):
 
 class DeviceError(HybridError, RuntimeError):
     """A requested compute device (cuda, mps) that this machine does not have."""
+
+
+class OutputError(HybridError, ValueError):
+    """An output location that would cost data (it is, contains or lies inside an input; it holds files this
+    tool did not write) or that cannot be written."""

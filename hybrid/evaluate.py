@@ -1,7 +1,7 @@
 """``python -m hybrid.evaluate RECONSTRUCTION_DIR --gt SEQUENCE``: a reconstruction against ground truth.
 
     python -m hybrid.evaluate RECONSTRUCTION_DIR --gt SEQUENCE [--max-depth MM] [--min-depth MM] [--colmap]
-        [--frames 1,2,3,4,5,10,20,30] [--device {cpu,cuda,mps}] [--colmap-max-size PX]
+        [--views 1,2,3,4,5,10,20,30] [--device {cpu,cuda,mps}] [--colmap-max-size PX]
 
 What it measures (the protocol) is written once in ``hybrid.evaluation``; what it writes in
 ``hybrid.evaluation.pipeline``. COLMAP failing gives exit status 2 (the network's metrics are written).
@@ -23,17 +23,26 @@ def _parse_sweep(text: str) -> tuple[int, ...]:
         values = tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"--frames takes a comma-separated list like 1,2,5, got {text!r}"
+            f"--views takes a comma-separated list like 1,2,5, got {text!r}"
         ) from None
-    if any(v < 0 for v in values):
-        raise argparse.ArgumentTypeError(f"--frames values must be >= 0, got {text!r}")
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"--views values must be >= 1 (1 = single frame), got {text!r}")
     return values
+
+
+EXAMPLES = """examples:
+  python -m hybrid.evaluate seq_reconstruction --gt seq
+  python -m hybrid.evaluate seq_reconstruction --gt seq --views 1,2,3 --max-depth 180
+  python -m hybrid.evaluate sinus_reconstruction --gt ../shared/data/sinus-liu-seg13 --colmap
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m hybrid.evaluate",
         description="Evaluate a reconstruction against ground truth (and COLMAP).",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("reconstruction", type=Path, help="folder written by python -m hybrid.reconstruct")
     p.add_argument(
@@ -50,10 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--colmap", action="store_true", help="also reconstruct the frames with COLMAP and compare"
     )
     p.add_argument(
-        "--frames",
+        "--views",
         type=_parse_sweep,
         default=DEFAULT_SWEEP,
-        help="numbers of test frames V for the sweep (default 1,2,3,4,5,10,20,30; '' for none)",
+        metavar="V,V,...",
+        help="numbers of test frames V for the sweep, each the target and V - 1 earlier frames "
+        "(default 1,2,3,4,5,10,20,30; '' for none)",
     )
     p.add_argument("--device", choices=["cpu", "cuda", "mps"], help="for the sweep's inference")
     p.add_argument(
@@ -81,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         max_depth=args.max_depth,
         min_depth=args.min_depth,
         colmap=args.colmap,
-        sweep=args.frames,
+        sweep=args.views,
         device=args.device,
         colmap_max_size=args.colmap_max_size,
         colmap_min_tri_angle=args.colmap_min_tri_angle,

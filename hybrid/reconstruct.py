@@ -1,7 +1,7 @@
 """``python -m hybrid.reconstruct SEQUENCE``: depth maps, camera poses, a point cloud and a COLMAP model.
 
-    python -m hybrid.reconstruct SEQUENCE [--checkpoint CKPT] [--frames V] [--out DIR] [--no-refine]
-        [--max-frames N] [--size WxH] [--estimate-intrinsics] [--device {cpu,cuda,mps}] [--overwrite]
+    python -m hybrid.reconstruct SEQUENCE [--checkpoint CKPT] [--views V] [--frames N] [--out DIR]
+        [--refine | --no-refine] [--size WxH] [--estimate-intrinsics] [--device {cpu,cuda,mps}] [--overwrite]
 
 What it writes and how: ``hybrid.reconstruction.pipeline``.
 """
@@ -13,43 +13,80 @@ import sys
 from pathlib import Path
 
 from hybrid.cli import run_command, setup_logging, size_argument
-from hybrid.reconstruction.pipeline import ReconstructOptions, reconstruct
+from hybrid.reconstruction.pipeline import REFINE_DEFAULT, ReconstructOptions, reconstruct
+
+EXAMPLES = """examples:
+  python -m hybrid.reconstruct clip.mp4 --checkpoint runs/cpu/checkpoints/student.pt
+  python -m hybrid.reconstruct seq/ --checkpoint student.pt --views 5 --frames 100 --out seq_rec
+  python -m hybrid.reconstruct clip.mp4 --checkpoint student.pt --estimate-intrinsics --refine
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m hybrid.reconstruct",
         description="Depth maps, camera poses, a point cloud and a COLMAP model of an endoscopic sequence.",
-    )
-    p.add_argument("sequence", type=Path, help="sequence folder, video file, or sinus SfM folder")
-    p.add_argument(
-        "--checkpoint", type=Path, help="student checkpoint (default: the installed default weights)"
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--frames", type=int, default=2, metavar="V", help="source frames in the cost volume (default 2)"
+        "sequence", type=Path, help="sequence folder, video file (mp4, avi, ...), or sinus SfM folder"
     )
-    p.add_argument("--out", type=Path, help="output folder (default SEQUENCE/reconstruction/)")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="student weights (RUN/checkpoints/student.pt; default: the installed default weights, else an "
+        "untrained model with a warning)",
+    )
+    p.add_argument(
+        "--views",
+        type=int,
+        default=3,
+        metavar="V",
+        help="test frames per target, itself included: the cost volume matches it against the V - 1 previous "
+        "frames (the paper's V; default 3, 1 = single frame)",
+    )
+    p.add_argument("--frames", type=int, metavar="N", help="use only the first N frames (default: all)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="output folder (default: <name>_reconstruction beside the input; never inside an input)",
+    )
     p.add_argument(
         "--refine",
         dest="refine",
         action="store_true",
-        default=True,
-        help="gtsam pose-graph refinement with skip pairs (t, t+2), (t, t+4) (default)",
+        default=REFINE_DEFAULT,
+        help="gtsam pose-graph refinement with skip pairs (t, t+2), (t, t+4)"
+        + (
+            " (default)"
+            if REFINE_DEFAULT
+            else " (off by default: it did not lower the error; see the README)"
+        ),
     )
-    p.add_argument("--no-refine", dest="refine", action="store_false", help="keep the chained network poses")
-    p.add_argument("--max-frames", type=int, help="use only the first N frames")
+    p.add_argument(
+        "--no-refine",
+        dest="refine",
+        action="store_false",
+        help="keep the chained network poses" + (" " if REFINE_DEFAULT else " (the default)"),
+    )
     p.add_argument(
         "--size",
         type=size_argument(multiple=32),
-        help="network input WIDTHxHEIGHT (default: the checkpoint's)",
+        metavar="WxH",
+        help="network input WIDTHxHEIGHT, multiples of 32 (default: the checkpoint's training size)",
     )
     p.add_argument(
         "--estimate-intrinsics",
         action="store_true",
-        help="without intrinsics.txt: estimate K by COLMAP self-calibration (SIMPLE_RADIAL)",
+        help="without intrinsics.txt: estimate K by COLMAP self-calibration and say how sure it is",
     )
     p.add_argument("--device", choices=["cpu", "cuda", "mps"], help="default: cuda, then mps, then cpu")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing output folder (only one this tool wrote; it says what it removes)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar, warnings only")
     return p
 
@@ -61,9 +98,9 @@ def main(argv: list[str] | None = None) -> int:
         sequence=args.sequence,
         out=args.out,
         checkpoint=args.checkpoint,
-        num_sources=args.frames,
+        views=args.views,
         refine=args.refine,
-        max_frames=args.max_frames,
+        max_frames=args.frames,
         size=args.size,
         estimate_intrinsics=args.estimate_intrinsics,
         device=args.device,
@@ -83,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"WARNING: {w}", file=sys.stderr)
         return 0
 
-    return run_command(body)
+    return run_command(body, "the output folder was not written (nothing partial is left)")
 
 
 if __name__ == "__main__":

@@ -16,12 +16,20 @@ from geometry.synthetic import SCENES, TEXTURES
 from hybrid.cli import run_command, size_argument
 from hybrid.data.synthetic import generate_sequence
 
+EXAMPLES = """examples:
+  python -m hybrid.synth out/lumen --scene lumen --frames 60 --seed 0
+  python -m hybrid.synth out/surface --scene surface --frames 60 --size 320x256 --texture strong
+  python -m hybrid.synth out/round --fov-mask --no-flicker --hfov 90
+"""
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m hybrid.synth",
         description="Render a synthetic endoscopy sequence with depth, poses and intrinsics into a plain "
         "sequence folder.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("out", type=Path, help="output folder (must not exist or be empty, unless --overwrite)")
     p.add_argument(
@@ -43,7 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--fov-mask", action="store_true", help="black circular border, written as mask.png")
     p.add_argument("--no-flicker", action="store_true", help="constant exposure gain noise (flicker 0)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing output folder (only one this tool wrote)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -55,10 +67,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--frames must be >= 1, got {args.frames}")
     if not 10.0 <= args.hfov <= 170.0:
         parser.error(f"--hfov must be in [10, 170] degrees, got {args.hfov}")
-    if args.out.exists() and not args.out.is_dir():
-        parser.error(f"{args.out} exists and is not a folder")
-    if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
-        parser.error(f"{args.out} exists and is not empty (use --overwrite to replace it)")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     overrides = {"flicker": 0.0} if args.no_flicker else {}
 

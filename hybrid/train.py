@@ -20,15 +20,46 @@ from hybrid.cli import run_command, setup_logging
 from hybrid.config import PRESETS
 from hybrid.training.run import STAGES, TrainOptions, run_training
 
+EXAMPLES = """examples:
+  python -m hybrid.train --preset cpu --data synthetic --out runs/cpu
+  python -m hybrid.train --preset cpu --data synthetic clips/ --out runs/mine --set loss.cross_teaching=0.02
+  python -m hybrid.train --out runs/cpu --data synthetic --resume --set optim.max_steps=2000
+  torchrun --nproc_per_node 4 -m hybrid.train --preset paper --data SEQ1 SEQ2 --out runs/paper
+"""
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hybrid.train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", choices=list(PRESETS), default="paper")
-    p.add_argument("--data", nargs="+", required=True, help="sequence folders, videos, or synthetic[:scene]")
-    p.add_argument("--out", required=True, type=Path, help="run directory")
-    p.add_argument("--stage", choices=STAGES, default="all")
-    p.add_argument("--config", help="TOML file overlaid on the preset")
+    p = argparse.ArgumentParser(
+        prog="python -m hybrid.train",
+        description=__doc__.split("\n\n")[0],
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--preset",
+        choices=list(PRESETS),
+        help="paper (the paper's setting, for GPUs), cpu (128x96, about half an hour on a laptop CPU), smoke "
+        "(seconds, for tests); required for a new run, a resumed run keeps its own",
+    )
+    p.add_argument(
+        "--data",
+        nargs="+",
+        required=True,
+        metavar="PATH",
+        help="sequence folders, videos, folders of them, or synthetic[:lumen|:surface] (rendered on the fly)",
+    )
+    p.add_argument("--out", required=True, type=Path, help="run folder (a new one, or one to --resume)")
+    p.add_argument(
+        "--stage",
+        choices=STAGES,
+        default="all",
+        help="teacher (the single-frame teacher), student (needs a trained teacher), or all (default)",
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML file overlaid on the preset")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the run in --out (only a folder this tool wrote)"
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -38,7 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config key, e.g. --set loss.smoothness=0.001 (repeatable)",
     )
     p.add_argument(
-        "--teacher", type=Path, help="teacher checkpoint for --stage student (default: RUN_DIR's own)"
+        "--teacher",
+        type=Path,
+        metavar="CKPT",
+        help="teacher weights for --stage student (default: RUN's own)",
     )
     p.add_argument("--device", choices=["cuda", "cpu", "mps"], help="default: cuda, then mps, then cpu")
     return p
@@ -55,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         config_file=args.config,
         overrides=args.overrides,
         resume=args.resume,
+        overwrite=args.overwrite,
         teacher=args.teacher,
         device=args.device,
     )
@@ -63,7 +98,9 @@ def main(argv: list[str] | None = None) -> int:
         run_training(opts)
         return 0
 
-    return run_command(body)
+    return run_command(
+        body, f"the last checkpoint is kept in {args.out / 'checkpoints'}; continue with --resume"
+    )
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ __all__ = [
     "depth_file_size",
     "read_mask_file",
     "checked_mask",
+    "frame_signature",
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -256,3 +257,11 @@ def checked_mask(path: Path, size_hw: tuple[int, int]) -> np.ndarray:
             f"{path}: mask is {mask.shape[1]}x{mask.shape[0]} but the images are {size_hw[1]}x{size_hw[0]}"
         )
     return mask
+
+
+def frame_signature(image: np.ndarray, grid: int = 4) -> list[float]:
+    """A tiny fingerprint of a frame: the mean grey level (0-255) of each cell of a ``grid`` x ``grid`` split.
+    It tells two sequences apart, and survives re-encoding (JPEG, PNG) of the same frames."""
+    gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    small = cv2.resize(gray, (grid, grid), interpolation=cv2.INTER_AREA)
+    return [round(float(v), 2) for v in small.ravel()]

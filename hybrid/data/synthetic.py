@@ -38,7 +38,7 @@ def generate_sequence(
         it = tqdm(it, total=frames, desc=f"render {scene}", unit="frame")
     depth_lo, depth_hi, means = np.inf, 0.0, []
     start = time.perf_counter()
-    with SequenceWriter(out_dir, K, mask=mask, overwrite=overwrite) as writer:
+    with SequenceWriter(out_dir, K, mask=mask, overwrite=overwrite, written_by="hybrid.synth") as writer:
         for f in it:
             writer.add(f.image, depth_mm=f.depth, world_from_camera=f.world_from_camera)
             valid = f.depth > 0

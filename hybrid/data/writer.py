@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import os
 import shutil
-import tempfile
 import weakref
 from collections.abc import Iterable
 from collections.abc import Sequence as SequenceABC
@@ -17,6 +16,7 @@ import numpy as np
 from geometry.camera import write_tum
 from hybrid.data.files import MASK_NAME
 from hybrid.errors import SequenceError
+from hybrid.outputs import check_output, finish_output, temporary_output
 
 __all__ = ["SequenceWriter", "write_sequence"]
 
@@ -34,7 +34,8 @@ class SequenceWriter:
             w.add(image_uint8, depth_mm=None, world_from_camera=None)
 
     Args:
-        path: target folder. It must not exist, or be empty, unless ``overwrite``.
+        path: target folder. It must not exist, or be empty, unless ``overwrite`` (which replaces only a folder
+            this tool wrote; ``hybrid.outputs``), and it may not be or hold one of ``inputs``.
         K: ``3,3`` intrinsics in pixels of the frames, or None (no intrinsics.txt).
         mask: ``H,W`` bool field of view, or None.
         overwrite: replace an existing non-empty ``path`` (only once the new folder is complete).
@@ -49,8 +50,12 @@ class SequenceWriter:
         *,
         overwrite: bool = False,
         image_format: str = "png",
+        written_by: str = "hybrid.data.writer",
+        inputs: tuple = (),
     ):
         self.path = Path(path)
+        self.written_by = written_by
+        self.inputs = tuple(inputs)
         if image_format not in ("png", "jpg"):
             raise SequenceError(f"{self.path}: image_format must be 'png' or 'jpg', got {image_format!r}")
         self.image_format = image_format
@@ -64,10 +69,7 @@ class SequenceWriter:
         self.mask = None if mask is None else np.asarray(mask)
         if self.mask is not None and self.mask.ndim != 2:
             raise SequenceError(f"{self.path}: mask must be H,W, got {self.mask.shape}")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = Path(
-            tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent)
-        )
+        self._tmp = temporary_output(self.path)
         # Deletes the temporary folder if this writer is dropped without close() (e.g. an uncaught error).
         self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._tmp), ignore_errors=True)
         (self._tmp / "images").mkdir()
@@ -79,11 +81,7 @@ class SequenceWriter:
         self._state = "open"
 
     def _check_target(self) -> None:
-        p = self.path
-        if p.exists() and not p.is_dir():
-            raise SequenceError(f"{p}: exists and is not a folder")
-        if p.is_dir() and any(p.iterdir()) and not self.overwrite:
-            raise SequenceError(f"{p}: folder exists and is not empty (pass overwrite=True to replace it)")
+        check_output(self.path, self.written_by, self.inputs, self.overwrite)
 
     def __len__(self) -> int:
         return self._count
@@ -197,18 +195,12 @@ class SequenceWriter:
             if self.mask is not None:
                 cv2.imwrite(str(self._tmp / MASK_NAME), self.mask.astype(np.uint8) * 255)
             self._check_target()  # the target may have appeared while frames were rendered
-            old = None
-            if self.path.exists():
-                old = self.path.with_name(f".{self.path.name}.{os.getpid()}.old")
-                os.rename(self.path, old)
-            os.rename(self._tmp, self.path)
+            finish_output(self._tmp, self.path, self.written_by)
         except BaseException:
             self.abort()
             raise
         self._state = "closed"
         self._cleanup.detach()
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
         logger.info("wrote %d frames to %s", self._count, self.path)
         return self.path
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from geometry.camera import read_tum
+from hybrid.data.files import frame_signature
 from hybrid.data.readers import read_sequence
 from hybrid.data.sequence import Sequence
 from hybrid.data.sinus import SinusReconstruction, is_sinus_folder, read_sinus
@@ -23,6 +24,8 @@ __all__ = [
     "read_reconstruction",
     "GroundTruth",
     "read_ground_truth",
+    "check_same_frames",
+    "check_depth_values",
     "sfm_points",
     "source_frames",
 ]
@@ -110,6 +113,51 @@ def read_ground_truth(path: str | os.PathLike, num_frames: int, input_size: tupl
             f"{input_size[0]}x{input_size[1]}: not the ground truth of this reconstruction"
         )
     return GroundTruth(path, seq.subset(range(num_frames)), sinus)
+
+
+def check_same_frames(
+    rec: Reconstruction, gt: GroundTruth, samples: int = 12, tolerance: float = 8.0
+) -> None:
+    """Raise EvaluationError when the ground truth's frames are not the reconstruction's input: up to
+    ``samples`` evenly spaced frames are compared by :func:`hybrid.data.files.frame_signature` (mean grey
+    level of 4x4 cells; a re-encoded copy of the same frames stays within a few levels)."""
+    signatures = rec.info.get("frame_signatures")
+    if not signatures:
+        logger.warning(
+            "%s: no frame signatures (an older reconstruction): cannot check the ground truth", rec.path
+        )
+        return
+    n = len(gt.sequence)
+    picked = sorted(set(np.linspace(0, n - 1, min(n, samples)).round().astype(int).tolist()))
+    off = []
+    for i in picked:
+        diff = float(np.abs(np.subtract(frame_signature(gt.sequence.image(i)), signatures[i])).mean())
+        if diff > tolerance:
+            off.append((i, diff))
+    if off:
+        shown = ", ".join(f"{i} ({d:.0f} grey levels)" for i, d in off[:5])
+        raise EvaluationError(
+            f"{gt.path}: its frames are not the reconstruction's input ({rec.info['sequence']}): "
+            f"{len(off)} of {len(picked)} compared frames differ, e.g. frames {shown}; "
+            "pass the ground truth of the sequence that was reconstructed"
+        )
+
+
+def check_depth_values(gt: GroundTruth) -> None:
+    """Raise EvaluationError naming the frames whose ground-truth depth holds NaN, infinite or negative
+    values (0 is the convention for "no measurement"), with how many pixels."""
+    bad = []
+    for i in range(len(gt.sequence)):
+        d = gt.sequence.depth(i)
+        count = int((~np.isfinite(d)).sum() + (d < 0).sum())
+        if count:
+            bad.append((i, count))
+    if bad:
+        shown = ", ".join(f"{i} ({c} pixels)" for i, c in bad[:5])
+        raise EvaluationError(
+            f"{gt.path}: ground-truth depth holds NaN, infinite or negative values in {len(bad)} frame(s): "
+            f"{shown}{' ...' if len(bad) > 5 else ''}; write 0 for pixels without a measurement"
+        )
 
 
 def sfm_points(gt: GroundTruth) -> dict[int, tuple[np.ndarray, np.ndarray]]:

@@ -17,11 +17,19 @@ from hybrid.errors import EvaluationError
 from hybrid.evaluation.cloud import cloud_metrics
 from hybrid.evaluation.colmap import colmap_check
 from hybrid.evaluation.depth import evaluate_depth, sparse_scores
-from hybrid.evaluation.inputs import read_ground_truth, read_reconstruction, sfm_points, source_frames
+from hybrid.evaluation.inputs import (
+    check_depth_values,
+    check_same_frames,
+    read_ground_truth,
+    read_reconstruction,
+    sfm_points,
+    source_frames,
+)
 from hybrid.evaluation.pose import pose_metrics
 from hybrid.evaluation.report import render_report, trajectory_comparison
 from hybrid.evaluation.sweep import frame_sweep
 from hybrid.io import to_json, write_json
+from hybrid.outputs import check_writable
 
 __all__ = ["DEFAULT_SWEEP", "EvaluateOptions", "evaluate"]
 
@@ -54,8 +62,15 @@ def evaluate(opts: EvaluateOptions) -> dict:
     n = int(info["num_frames"])
     if not 0 <= opts.min_depth < opts.max_depth:
         raise EvaluationError(f"need 0 <= --min-depth < --max-depth, got {opts.min_depth}, {opts.max_depth}")
+    check_writable(rec.path)  # before any work: the metrics must have somewhere to go
+    gt_path, rec_path = Path(opts.gt).absolute().resolve(), rec.path.absolute().resolve()
+    if gt_path == rec_path or rec_path in gt_path.parents:
+        raise EvaluationError(f"{opts.gt}: is the reconstruction folder (or lies in it), not its ground truth")
     gt = read_ground_truth(opts.gt, n, tuple(info["input_size"]))
+    check_same_frames(rec, gt)
     seq = gt.sequence
+    if seq.has_depth:
+        check_depth_values(gt)
     if not (seq.has_depth or seq.has_poses or gt.sinus is not None or opts.colmap):
         raise EvaluationError(
             f"{opts.gt}: has no depth maps, poses or SfM points to compare with; add depth/ or poses.txt, or "
@@ -134,6 +149,7 @@ def evaluate(opts: EvaluateOptions) -> dict:
         "colmap": opts.colmap,
         "colmap_max_size": opts.colmap_max_size,
         "colmap_min_tri_angle": opts.colmap_min_tri_angle,
+        "views": info["num_sources"] + 1,
         "num_sources": info["num_sources"],
         "refine": info["refine"],
         "num_frames": n,

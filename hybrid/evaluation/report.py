@@ -45,7 +45,7 @@ def add_metrics_section(rep: HtmlReport, m: dict, recon_dir: Path) -> None:
     depth_rows = []
     if "abs_rel" in m:
         depth_rows.append(
-            ["dense depth, V = " + str(s.get("num_sources")), m.get("n_frames")]
+            ["dense depth, V = " + str(s.get("views")), m.get("n_frames")]
             + [c for k in keys for c in _ci(m.get(k))]
         )
     for row in m.get("sweep", {}).get("results", []):

@@ -31,15 +31,19 @@ def frame_sweep(
     device: str | None = None,
     progress: bool = True,
 ) -> dict:
-    """Depth scores for each V in ``values`` (``{"results": [...], "skipped": [...]}``); what cannot be done is
-    said in ``notes``."""
+    """Depth scores for each number of test frames V in ``values`` (V counts the target: V = 1 is single-frame
+    use; V frames are the target and V - 1 cached earlier frames), each on the frames that have V - 1 earlier
+    frames. Returns ``{"results": [...], "skipped": [...]}``; what cannot be done is said in ``notes``."""
     n = len(frames)
     out: dict = {"results": [], "skipped": []}
     values = sorted(set(int(v) for v in values))
-    todo = [v for v in values if v <= n - 1]
+    bad = [v for v in values if v < 1]
+    if bad:
+        raise ValueError(f"numbers of test frames V must be >= 1, got {bad}")
+    todo = [v for v in values if v <= n]
     for v in values:
-        if v > n - 1:
-            reason = f"needs at least {v + 1} frames; the sequence has {n}"
+        if v > n:
+            reason = f"needs at least {v} frames; the sequence has {n}"
             out["skipped"].append({"V": v, "reason": reason})
             logger.warning("sweep: V = %d skipped: %s", v, reason)
     if not todo:
@@ -57,21 +61,21 @@ def frame_sweep(
     W, H = rec.info["network_size"]
     plan = plan_frames(frames, W, H)
     for v in todo:
-        # Scored on the frames that have all V earlier frames: the paper's "V test frames" per target.
+        first = v - 1  # the first frame that has V - 1 earlier frames
         stream = (
             (i, r["depth_full"])
-            for i, r in run_inference(loaded.model, plan, v, device, (), progress, desc=f"sweep V={v}")
-            if i >= v
+            for i, r in run_inference(loaded.model, plan, v - 1, device, (), progress, desc=f"sweep V={v}")
+            if i >= first
         )
         if gt.sequence.has_depth:
             preds = (d for _, d in stream)
-            gts = (gt.sequence.depth(i) for i in range(v, n))
-            masks = None if gt.sequence.mask is None else (gt.sequence.mask for _ in range(v, n))
+            gts = (gt.sequence.depth(i) for i in range(first, n))
+            masks = None if gt.sequence.mask is None else (gt.sequence.mask for _ in range(first, n))
             row = evaluate_depth(gts, preds, masks, min_depth, max_depth)
             kind = "dense"
         else:
             cache = dict(stream)
-            row = sparse_scores(cache.__getitem__, {i: p for i, p in sfm_points.items() if i >= v})
+            row = sparse_scores(cache.__getitem__, {i: p for i, p in sfm_points.items() if i >= first})
             kind = "SfM points"
-        out["results"].append({"V": v, "kind": kind, "first_frame": v, **row})
+        out["results"].append({"V": v, "kind": kind, "first_frame": first, **row})
     return out

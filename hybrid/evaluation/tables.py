@@ -78,7 +78,7 @@ def format_metrics(m: dict) -> str:
     lines = []
     rows, frames = {}, {}
     if "abs_rel" in m:
-        name = f"ours V={s['num_sources']} (all frames)"
+        name = f"ours V={s['views']} (all frames)"
         rows[name], frames[name] = m, str(m["n_frames"])
     if "sfm_depth" in m:
         rows["at SfM points"], frames["at SfM points"] = m["sfm_depth"], str(m["sfm_depth"]["n_frames"])

@@ -6,8 +6,8 @@ each frame is cropped to the field-of-view mask's bounding box (when there is a 
 network's input size (the checkpoint config's ``data.width`` x ``data.height``, or ``size``) with K scaled
 alongside, and its depth is mapped back to the full input frame (zeros outside the crop and the mask).
 
-The output folder (default ``SEQUENCE/reconstruction/``; for a video ``<video stem>_reconstruction/``
-beside it) receives::
+The output folder (default ``<name>_reconstruction/`` beside the input folder or video, never inside an
+input; ``hybrid.outputs`` has the rules) receives::
 
     depth/NNNNNN.npy      float32 H,W at the input frame's resolution, in the model's units (see below)
     depth_vis/NNNNNN.png  coloured depth (near = bright)
@@ -27,9 +27,7 @@ that looks complete.
 from __future__ import annotations
 
 import logging
-import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -41,34 +39,33 @@ import torch
 from geometry.camera import write_tum
 from geometry.pointcloud import cloud_settings, fuse_depth_maps, write_ply
 from geometry.sfm import write_colmap_model
+from hybrid.data.files import frame_signature
 from hybrid.data.readers import read_sequence
 from hybrid.data.sequence import Sequence
 from hybrid.errors import ReconstructionError
 from hybrid.io import write_json
 from hybrid.models import UNTRAINED_WARNING, LoadedModel, load_student, pick_device
+from hybrid.outputs import check_output, finish_output, temporary_output
 from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
 from hybrid.reconstruction.intrinsics import estimate_intrinsics
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
 from hybrid.report import colorize_depth, trajectory_figure
 
-__all__ = ["ReconstructOptions", "default_out_dir", "reconstruct"]
+__all__ = ["REFINE_DEFAULT", "ReconstructOptions", "default_out_dir", "reconstruct"]
 
 logger = logging.getLogger(__name__)
 
+WRITTEN_BY = "hybrid.reconstruct"
+# Pose-graph refinement by default? Chosen from experiments/pose_graph_refinement (README, "Results").
+REFINE_DEFAULT = True
+
 
 def default_out_dir(sequence_path: Path) -> Path:
-    """``SEQUENCE/reconstruction/``, or ``<video stem>_reconstruction/`` beside a video."""
-    if sequence_path.is_file():
-        return sequence_path.with_name(f"{sequence_path.stem}_reconstruction")
-    return sequence_path / "reconstruction"
-
-
-def _check_out_dir(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise ReconstructionError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise ReconstructionError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
+    """``<name>_reconstruction/`` beside the input (a folder ``seq/`` or a video ``seq.mp4``), never inside it."""
+    path = Path(sequence_path).absolute()
+    stem = path.stem if path.is_file() else path.name
+    return path.with_name(f"{stem}_reconstruction")
 
 
 def _missing_intrinsics_message(seq: Sequence, path: Path) -> str:
@@ -87,9 +84,9 @@ class ReconstructOptions:
     sequence: Path
     out: Path | None = None
     checkpoint: Path | None = None
-    num_sources: int = 2
-    refine: bool = True
-    max_frames: int | None = None
+    views: int = 3  # V, the paper's test frames per target: the target and V - 1 earlier frames
+    refine: bool = REFINE_DEFAULT
+    max_frames: int | None = None  # use only the first N frames
     size: tuple[int, int] | None = None  # (width, height) network input override
     estimate_intrinsics: bool = False
     device: str | None = None
@@ -108,17 +105,17 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     path = Path(opts.sequence)
     seq = read_sequence(path)
     out = Path(opts.out) if opts.out else default_out_dir(path)
-    _check_out_dir(out, opts.overwrite)
+    check_output(out, WRITTEN_BY, [path], opts.overwrite)
     if opts.max_frames is not None:
         if opts.max_frames < 1:
-            raise ReconstructionError(f"--max-frames must be >= 1, got {opts.max_frames}")
+            raise ReconstructionError(f"--frames must be >= 1, got {opts.max_frames}")
         seq = seq.subset(range(min(opts.max_frames, len(seq))))
-    V = int(opts.num_sources)
-    if V < 0:
-        raise ReconstructionError(f"--frames must be >= 0, got {V}")
+    if int(opts.views) < 1:
+        raise ReconstructionError(f"--views must be >= 1 (1 = single frame), got {opts.views}")
+    V = int(opts.views) - 1  # cached lookup frames of the cost volume
     if len(seq) < V + 1:
         raise ReconstructionError(
-            f"{path}: {len(seq)} frame(s), but V = {V} source frames need at least {V + 1}; pass a smaller --frames"
+            f"{path}: {len(seq)} frame(s), but --views {V + 1} needs at least {V + 1}; pass a smaller --views"
         )
     if seq.K is None and not opts.estimate_intrinsics:
         raise ReconstructionError(_missing_intrinsics_message(seq, path))
@@ -131,8 +128,7 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     if loaded.untrained:
         warnings.append(UNTRAINED_WARNING)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    tmp = temporary_output(out)
     try:
         intrinsics = {"source": "intrinsics given with the sequence"}
         if seq.K is None:
@@ -149,13 +145,7 @@ def reconstruct(opts: ReconstructOptions) -> dict:
             seq = replace(seq, K=K_est)
         plan = plan_frames(seq, width, height)
         info = _run_and_write(seq, plan, loaded, V, opts, tmp, device, warnings, intrinsics, path, wall0)
-        old = None
-        if out.exists():
-            old = out.with_name(f".{out.name}.{os.getpid()}.old")
-            os.rename(out, old)
-        os.rename(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        finish_output(tmp, out, WRITTEN_BY)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -183,7 +173,7 @@ def _run_and_write(
     (tmp / "depth_vis").mkdir()
     skip = SKIP_DELTAS if opts.refine else ()
     preview_idx = sorted(set(np.linspace(0, n - 1, min(n, 6)).round().astype(int).tolist()))
-    preview_images, preview_depths = [], []
+    preview_images, preview_depths, signatures = [], [], []
     medians = []
     vis_range = None
     inference = None
@@ -198,6 +188,7 @@ def _run_and_write(
         vis = colorize_depth(depth, *(vis_range or (None, None)), mask=plan.mask)
         cv2.imwrite(str(tmp / "depth_vis" / f"{i:06d}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
         medians.append(float(np.median(depth[valid])) if valid.any() else np.nan)
+        signatures.append(frame_signature(seq.image(i)))
         if i in preview_idx:
             x0, y0, cw, ch = plan.crop  # the preview drops the black border around a round field of view
             preview_images.append(seq.image(i)[y0 : y0 + ch, x0 : x0 + cw])
@@ -266,6 +257,8 @@ def _run_and_write(
         "num_frames": n,
         "max_frames": opts.max_frames,
         "frame_names": names,
+        "frame_signatures": signatures,  # so that hybrid.evaluate can tell another sequence's ground truth
+        "views": V + 1,
         "num_sources": V,
         "refine": bool(opts.refine),
         "skip_deltas": list(SKIP_DELTAS) if opts.refine else [],

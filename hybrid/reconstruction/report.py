@@ -36,7 +36,7 @@ def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
         ("network input (W x H)", "x".join(map(str, info["network_size"]))),
         ("crop (x0, y0, w, h)", ", ".join(map(str, info["crop"]))),
         ("model", model["source"] + (f": {model['checkpoint']}" if model.get("checkpoint") else "")),
-        ("source frames V", info["num_sources"]),
+        ("test frames V (the target and V - 1 earlier frames)", info["num_sources"] + 1),
         (
             "pose-graph refinement",
             "on (skip pairs " + ", ".join(map(str, info["skip_deltas"])) + ")" if info["refine"] else "off",

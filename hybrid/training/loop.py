@@ -1,6 +1,11 @@
 """The training loop shared by the teacher's and the student's stages: deterministic batches, Adam with a
-step schedule, checkpoints (atomic, the newest ``keep_last`` kept), ``log.jsonl`` and TensorBoard logs,
-exact resume, a stop with a message on a non-finite loss, and DistributedDataParallel under ``torchrun``.
+step schedule, checkpoints, ``log.jsonl`` and TensorBoard logs, exact resume, a stop with a message on a
+non-finite loss, and DistributedDataParallel under ``torchrun``.
+
+Checkpoints of a stage ``name`` (``student`` or ``teacher``), all written atomically into ``checkpoints/``:
+``name.pt`` the latest weights with the config (what ``hybrid.reconstruct`` and ``hybrid.evaluate`` read),
+``name-stepNNNNNNN.pt`` the weights of the newest ``keep_last`` checkpoints, and ``name_state.pt`` the latest
+full state (weights, optimiser, schedule, RNG) that ``--resume`` continues from.
 """
 
 from __future__ import annotations
@@ -157,20 +162,27 @@ class Loop:
         def save(step: int) -> None:
             if not self.d.main:
                 return
-            payload = {
+            weights = {
                 "kind": name,
                 "stage": stage,
                 "step": step,
                 "epoch": step // spe,
                 "config": config_to_dict(cfg),
+                **payload_fn(),
+            }
+            # What a user keeps: the weights (name.pt, and the newest keep_last step snapshots); what a resume
+            # needs on top, the optimiser, schedule and RNG, only in the latest full state (name_state.pt).
+            save_checkpoint(self.ckpt_dir / f"{name}.pt", weights)
+            if cfg.keep_last > 0:
+                save_checkpoint(self.ckpt_dir / f"{name}-step{step:07d}.pt", weights)
+            prune_checkpoints(self.ckpt_dir, name, cfg.keep_last)
+            state = {
+                **weights,
                 "optimizer": optim.state_dict(),
                 "scheduler": sched.state_dict(),
                 "rng": {"torch": torch.get_rng_state()},
-                **payload_fn(),
             }
-            save_checkpoint(self.ckpt_dir / f"{name}-step{step:07d}.pt", payload)
-            save_checkpoint(self.ckpt_dir / ("last.pt" if name == "student" else f"{name}_last.pt"), payload)
-            prune_checkpoints(self.ckpt_dir, name, cfg.keep_last)
+            save_checkpoint(self.ckpt_dir / f"{name}_state.pt", state)
 
         from tqdm import tqdm
 

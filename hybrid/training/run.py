@@ -1,14 +1,18 @@
 """A whole training run: config, data, device and processes, the stages, and the run directory.
 
-A run directory holds ``config.toml`` (resolved), ``checkpoints/`` (``teacher_last.pt``, ``last.pt`` for the
-student, and the newest ``keep_last`` step checkpoints of each), ``log.jsonl`` (one JSON object per logged
-step), TensorBoard event files under ``tb/`` and ``summary.json`` at the end.
+A run directory holds ``config.toml`` (resolved), ``checkpoints/`` (``student.pt`` / ``teacher.pt``: the
+weights to use; ``*_state.pt``: the latest full state for ``--resume``; the newest ``keep_last`` step
+snapshots, see ``hybrid.training.loop``), ``log.jsonl`` (one JSON object per logged step), TensorBoard event
+files under ``tb/``, ``summary.json`` at the end, and the marker of a folder this tool wrote
+(``hybrid.outputs``).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import shutil
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,18 +22,38 @@ import torch
 import torch.distributed as dist
 
 from geometry.files import write_text_atomic
-from hybrid.config import TrainConfig, apply_overrides, config_from_dict, config_to_dict, make_config, to_toml
+from hybrid.checkpoint import load_checkpoint
+from hybrid.config import (
+    PRESETS,
+    TrainConfig,
+    apply_overrides,
+    config_from_dict,
+    config_to_dict,
+    make_config,
+    to_toml,
+)
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
 from hybrid.errors import TrainingError
 from hybrid.io import write_json
 from hybrid.models import load_teacher, pick_device
+from hybrid.outputs import MARKER, check_apart_from_inputs, check_output, check_writable, write_marker
 from hybrid.training.loop import Dist, Loop, init_distributed, weights_digest
 from hybrid.training.stages import train_student, train_teacher
 
-__all__ = ["TrainOptions", "STAGES", "resolve_config", "build_dataset", "run_training"]
+__all__ = [
+    "TrainOptions",
+    "STAGES",
+    "resolve_config",
+    "prepare_run_dir",
+    "truncate_log",
+    "build_dataset",
+    "run_training",
+]
 
 logger = logging.getLogger(__name__)
+
+WRITTEN_BY = "hybrid.train"
 
 STAGES = ("teacher", "student", "all")
 
@@ -40,11 +64,12 @@ class TrainOptions:
 
     data: list[str]
     out: Path
-    preset: str = "paper"
+    preset: str | None = None  # required for a new run; a resumed run keeps its own
     stage: str = "all"
     config_file: str | None = None
     overrides: list[str] = field(default_factory=list)
     resume: bool = False
+    overwrite: bool = False
     teacher: Path | None = None
     device: str | None = None
 
@@ -54,8 +79,84 @@ def resolve_config(opts: TrainOptions) -> TrainConfig:
     saved = Path(opts.out) / "config.toml"
     if opts.resume and saved.exists():
         cfg = config_from_dict(tomllib.loads(saved.read_text()), str(saved))
+        if opts.preset and opts.preset != cfg.preset:
+            raise TrainingError(
+                f"{saved}: the run was trained with --preset {cfg.preset}, not {opts.preset}; a resumed run keeps "
+                "its config (leave out --preset, or change single keys with --set)"
+            )
         return apply_overrides(cfg, list(opts.overrides))
+    if not opts.preset:
+        raise TrainingError(
+            f"--preset is required: one of {', '.join(PRESETS)} (the README says which is which)"
+        )
     return make_config(opts.preset, opts.config_file, opts.overrides)
+
+
+def _saved_steps(run_dir: Path) -> dict[str, int]:
+    """The step of each stage's latest full state in a run folder (``{"teacher": 400, "student": 1000}``)."""
+    steps = {}
+    for name in ("teacher", "student"):
+        path = run_dir / "checkpoints" / f"{name}_state.pt"
+        if path.is_file():
+            steps[name] = int(load_checkpoint(path, kind=name, mmap=True)["step"])
+    return steps
+
+
+def prepare_run_dir(opts: TrainOptions) -> dict[str, int]:
+    """Check the run folder against ``--resume`` / ``--overwrite`` (a run is never clobbered, ``--resume``
+    never starts afresh) and prepare it; returns the steps a resume continues from (empty for a new run)."""
+    run_dir = Path(opts.out)
+    inputs = [d for d in opts.data if Path(d).exists()]
+    holds_run = (run_dir / "config.toml").is_file()
+    if opts.resume:
+        check_apart_from_inputs(run_dir, inputs)
+        check_writable(run_dir)
+        steps = _saved_steps(run_dir) if holds_run else {}
+        if not steps:
+            raise TrainingError(
+                f"{run_dir}: --resume found no run to continue (no config.toml and checkpoints/*_state.pt); "
+                "leave out --resume to start a new run"
+            )
+        logger.info(
+            "resuming %s from %s", run_dir, ", ".join(f"the {k} at step {v}" for k, v in steps.items())
+        )
+        truncate_log(run_dir / "log.jsonl", steps)
+        return steps
+    if holds_run and not opts.overwrite:
+        steps = _saved_steps(run_dir)
+        where = ", ".join(f"{k} at step {v}" for k, v in steps.items()) or "no checkpoint yet"
+        raise TrainingError(
+            f"{run_dir}: already holds a run ({where}); pass --resume to continue it, --overwrite to replace "
+            "it, or choose another --out"
+        )
+    check_output(run_dir, WRITTEN_BY, inputs, opts.overwrite)
+    return {}
+
+
+def start_run_dir(opts: TrainOptions) -> None:
+    """Create (or, with ``--overwrite``, empty) the run folder checked by :func:`prepare_run_dir`, marked as
+    written by this tool; a resumed run's folder is kept as it is."""
+    run_dir = Path(opts.out)
+    if not opts.resume and run_dir.is_dir() and any(run_dir.iterdir()):
+        logger.warning("--overwrite: removing the run in %s", run_dir)
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not (run_dir / MARKER).exists():
+        write_marker(run_dir, WRITTEN_BY)
+
+
+def truncate_log(path: Path, steps: dict[str, int]) -> None:
+    """Drop the lines of ``log.jsonl`` logged after the checkpoints a resume continues from, so no step
+    appears twice (a stage without a checkpoint loses all its lines)."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        row = json.loads(line)
+        name = str(row.get("stage", "")).split(":")[0]
+        if int(row.get("step", 0)) <= steps.get(name, 0):
+            keep.append(line)
+    write_text_atomic(path, "".join(f"{line}\n" for line in keep))
 
 
 def build_dataset(sequences: list, cfg: TrainConfig) -> TripletDataset:
@@ -90,12 +191,14 @@ def run_training(opts: TrainOptions) -> dict:
     cfg = resolve_config(opts)
     device = pick_device(opts.device, int(os.environ.get("LOCAL_RANK", 0)))
     d = init_distributed(device)
+    if d.main:
+        prepare_run_dir(opts)  # before the data: a wrong --out is told at once
     torch.manual_seed(cfg.seed + d.rank)
     np.random.seed(cfg.seed + d.rank)
     sequences = load_sequences(opts.data, cfg)
     dataset = build_dataset(sequences, cfg)
     if d.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        start_run_dir(opts)
         write_text_atomic(run_dir / "config.toml", to_toml(cfg))
         logger.info(
             "%d sequences, %d samples, device %s, %d process(es)",
@@ -110,7 +213,7 @@ def run_training(opts: TrainOptions) -> dict:
         teacher = train_teacher(loop, cfg, opts.resume)
     if opts.stage in ("student", "all"):
         if teacher is None and (cfg.loss.cross_teaching > 0 or cfg.model.pose_init == "teacher"):
-            path = Path(opts.teacher) if opts.teacher else run_dir / "checkpoints" / "teacher_last.pt"
+            path = Path(opts.teacher) if opts.teacher else run_dir / "checkpoints" / "teacher.pt"
             teacher = load_teacher(path, cfg, device)
         final = train_student(loop, cfg, opts.resume, teacher)
     else:

@@ -70,7 +70,7 @@ def train_teacher(loop: Loop, cfg: TrainConfig, resume: bool) -> AFTeacher:
     flow_steps = total_steps(tc.flow_epochs, tc.flow_max_steps, spe)
     total = flow_steps + total_steps(tc.depth_epochs, tc.depth_max_steps, spe)
     ckpt = None
-    last = loop.ckpt_dir / "teacher_last.pt"
+    last = loop.ckpt_dir / "teacher_state.pt"
     if resume and last.exists():
         ckpt = load_checkpoint(last, kind="teacher")
         load_state_strict(teacher, ckpt["model"], last)
@@ -116,7 +116,7 @@ def train_student(
         model.pose_net.load_state_dict(teacher.pose_net.state_dict())
         logger.info("student PoseNet initialised from the teacher's")
     ckpt = None
-    last = loop.ckpt_dir / "last.pt"
+    last = loop.ckpt_dir / "student_state.pt"
     if resume and last.exists():
         ckpt = load_checkpoint(last, kind="student")
         load_state_strict(model, ckpt["model"], last)

@@ -35,7 +35,7 @@ def checkpoints(tmp_path_factory):
     r = student.depth_net.cost_volume.depth_range
     common = {"config": config_to_dict(cfg), "step": 0}
     save_checkpoint(
-        root / "last.pt",
+        root / "student.pt",
         {
             "kind": "student",
             "model": student.state_dict(),
@@ -43,8 +43,8 @@ def checkpoints(tmp_path_factory):
             **common,
         },
     )
-    save_checkpoint(root / "teacher_last.pt", {"kind": "teacher", "model": teacher.state_dict(), **common})
-    return root / "last.pt", root / "teacher_last.pt"
+    save_checkpoint(root / "teacher.pt", {"kind": "teacher", "model": teacher.state_dict(), **common})
+    return root / "student.pt", root / "teacher.pt"
 
 
 def _written(path) -> dict:

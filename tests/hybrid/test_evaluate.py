@@ -56,8 +56,8 @@ def evaluated(tmp_path_factory):
     seq = root / "seq"
     generate_sequence(seq, scene="lumen", frames=N, size=(W, H), seed=0)
     ckpt = _checkpoint(root / "student.pt")
-    out = _reconstruct(seq, ckpt, root / "rec")
-    assert ev.main([str(out), "--gt", str(seq), "--frames", "1,2,20", "--quiet"]) == 0
+    out = _reconstruct(seq, ckpt, root / "rec", "--refine")
+    assert ev.main([str(out), "--gt", str(seq), "--views", "1,3,20", "--quiet"]) == 0
     return root, seq, ckpt, out, json.loads((out / "metrics.json").read_text())
 
 
@@ -78,15 +78,15 @@ def test_metrics_json_has_the_required_keys_and_cis(evaluated):
     assert m["n_frames"] == N
     assert {"pose", "cloud", "sweep", "settings", "notes"} <= set(m)
     s = m["settings"]
-    assert (s["max_depth"], s["min_depth"], s["num_sources"], s["gt_units"]) == (150.0, 1e-3, 2, "mm")
+    assert (s["max_depth"], s["min_depth"], s["views"], s["gt_units"]) == (150.0, 1e-3, 3, "mm")
     assert set(m["pose"]) == {"units", "refined", "unrefined"}
     for name in ("refined", "unrefined"):
         p = m["pose"][name]
         assert {"ate", "ate_rmse", "re"} <= set(p["snippet"]) and {"rmse", "relative"} <= set(p["ate_full"])
         assert {"trans_rmse", "rot_rmse_deg"} <= set(p["rpe"])
     assert {"trajectory_sim3", "sim3_median_depth_scale"} <= set(m["cloud"])
-    assert [r["V"] for r in m["sweep"]["results"]] == [1, 2]
-    assert m["sweep"]["skipped"] == [{"V": 20, "reason": "needs at least 21 frames; the sequence has 10"}]
+    assert [r["V"] for r in m["sweep"]["results"]] == [1, 3]
+    assert m["sweep"]["skipped"] == [{"V": 20, "reason": "needs at least 20 frames; the sequence has 10"}]
 
 
 def test_depth_metrics_equal_a_direct_call_on_the_written_files(evaluated):
@@ -95,8 +95,9 @@ def test_depth_metrics_equal_a_direct_call_on_the_written_files(evaluated):
     for k in DEPTH_KEYS:
         assert m[k]["mean"] == pytest.approx(direct[k]["mean"], rel=1e-12)
         assert m[k]["ci95"] == pytest.approx(direct[k]["ci95"], rel=1e-12)
-    # the sweep's V = 2 re-runs the reconstruction's own inference: same depth on the frames with 2 sources
-    row = next(r for r in m["sweep"]["results"] if r["V"] == 2)
+    # the sweep's V = 3 re-runs the reconstruction's own inference (V = 3: two cached earlier frames):
+    # the same depth on the frames that have both
+    row = next(r for r in m["sweep"]["results"] if r["V"] == 3)
     direct = evaluate_depth(_gt_depths(seq, range(2, N)), _pred_depths(out, range(2, N)), max_depth=150.0)
     assert row["n_frames"] == N - 2
     for k in DEPTH_KEYS:
@@ -115,7 +116,7 @@ def test_pose_metrics_equal_direct_calls(evaluated):
         assert p["ate_full"]["rmse"] == pytest.approx(absolute_trajectory_error(T, gt)["rmse"])
         assert p["rpe"]["trans_rmse"] == pytest.approx(relative_pose_error(T, gt)["trans_rmse"])
     html = (out / "report.html").read_text()
-    assert "Evaluation" in html and "snippet ATE" in html and "sweep V = 2" in html
+    assert "Evaluation" in html and "snippet ATE" in html and "sweep V = 3" in html
 
 
 def test_an_oracle_reconstruction_scores_perfectly(evaluated, tmp_path):
@@ -130,7 +131,7 @@ def test_an_oracle_reconstruction_scores_perfectly(evaluated, tmp_path):
     poses = sim.apply_poses(seq.world_from_camera)
     write_tum(oracle / "poses.txt", poses)
     write_tum(oracle / "poses_unrefined.txt", poses)
-    assert ev.main([str(oracle), "--gt", str(seq_dir), "--frames", "", "--quiet"]) == 0
+    assert ev.main([str(oracle), "--gt", str(seq_dir), "--views", "", "--quiet"]) == 0
     m = json.loads((oracle / "metrics.json").read_text())
     assert m["abs_rel"]["mean"] < 1e-6 and m["rmse"]["mean"] < 1e-4 and m["a1"]["mean"] == 1.0
     assert m["scale_ratio"]["median"] == pytest.approx(2.0)
@@ -151,7 +152,7 @@ def test_colmap_on_the_default_low_texture_scene_reports_registration_and_gap(ev
     """The default (endoscopic) texture starves SIFT: the report says how many frames COLMAP registered and,
     when it registered enough, how far its trajectory is from the ground truth."""
     _, seq, _, out, _ = evaluated
-    rc_code = ev.main([str(out), "--gt", str(seq), "--colmap", "--frames", "", "--quiet"])
+    rc_code = ev.main([str(out), "--gt", str(seq), "--colmap", "--views", "", "--quiet"])
     m = json.loads((out / "metrics.json").read_text())
     c = m["colmap"]
     html = (out / "report.html").read_text()
@@ -174,7 +175,7 @@ def test_a_colmap_failure_is_recorded_and_keeps_the_network_results(evaluated, t
         raise SfmError("COLMAP registered no frame: 10 images, 12 SIFT features per image; too few features")
 
     monkeypatch.setattr(colmap_check_module, "run_colmap", fails)
-    assert ev.main([str(copy), "--gt", str(seq), "--colmap", "--frames", "", "--quiet"]) == 2
+    assert ev.main([str(copy), "--gt", str(seq), "--colmap", "--views", "", "--quiet"]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and "COLMAP registered no frame" in err[0]
     m = json.loads((copy / "metrics.json").read_text())
@@ -193,8 +194,8 @@ def test_a_colmap_failure_is_recorded_and_keeps_the_network_results(evaluated, t
 def test_colmap_on_a_textured_scene_agrees_with_the_ground_truth(tmp_path):
     seq = tmp_path / "strong"
     generate_sequence(seq, scene="surface", frames=16, size=(256, 192), seed=0, texture="strong")
-    out = _reconstruct(seq, _checkpoint(tmp_path / "s.pt"), tmp_path / "rec")
-    assert ev.main([str(out), "--gt", str(seq), "--colmap", "--frames", "", "--quiet"]) == 0
+    out = _reconstruct(seq, _checkpoint(tmp_path / "s.pt"), tmp_path / "rec", "--refine")
+    assert ev.main([str(out), "--gt", str(seq), "--colmap", "--views", "", "--quiet"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     c = m["colmap"]
     assert c["ok"] and c["registered"] >= 14, c
@@ -212,7 +213,14 @@ def test_colmap_on_a_textured_scene_agrees_with_the_ground_truth(tmp_path):
 @pytest.mark.slow
 def test_sinus_sequence_end_to_end_with_sfm_ground_truth(tmp_path, capsys, sinus_dir):
     out = _reconstruct(
-        sinus_dir, _checkpoint(tmp_path / "s.pt"), tmp_path / "rec", "--max-frames", "12", "--size", "128x96"
+        sinus_dir,
+        _checkpoint(tmp_path / "s.pt"),
+        tmp_path / "rec",
+        "--frames",
+        "12",
+        "--size",
+        "128x96",
+        "--refine",
     )
     assert np.load(out / "depth" / "000000.npy").shape == (1080, 1920)
     code = ev.main(
@@ -221,7 +229,7 @@ def test_sinus_sequence_end_to_end_with_sfm_ground_truth(tmp_path, capsys, sinus
             "--gt",
             str(sinus_dir),
             "--colmap",
-            "--frames",
+            "--views",
             "1,2,20",
             "--colmap-max-size",
             "640",

@@ -53,7 +53,7 @@ def data(tmp_path_factory):
 def recon(data):
     root, seq, ckpt = data
     out = root / "out"
-    assert rc.main([str(seq), "--checkpoint", str(ckpt), "--out", str(out), "--quiet"]) == 0
+    assert rc.main([str(seq), "--checkpoint", str(ckpt), "--out", str(out), "--refine", "--quiet"]) == 0
     return out, json.loads((out / INFO_NAME).read_text())
 
 
@@ -111,7 +111,9 @@ def test_every_output_is_written_and_consistent(data, recon):
     assert html.count("data:image/png;base64") >= 2
     # Reconstruction does not evaluate: comparing with the sequence's poses is hybrid.evaluate's job.
     assert "trajectory_vs_gt" not in info and "ATE RMSE" not in html
-    assert info["fps"]["total"] > 0 and info["num_sources"] == 2 and info["refine"] is True
+    assert (
+        info["fps"]["total"] > 0 and (info["views"], info["num_sources"]) == (3, 2) and info["refine"] is True
+    )
     assert info["network_size"] == [64, 64] and info["input_size"] == [W, H]
 
 
@@ -217,7 +219,7 @@ def test_video_input_writes_beside_the_video(data, tmp_path):
         writer.write(cv2.cvtColor(seq.image(i), cv2.COLOR_RGB2BGR))
     writer.release()
     shutil.copy(seq_dir / "intrinsics.txt", tmp_path / "intrinsics.txt")
-    assert rc.main([str(video), "--checkpoint", str(ckpt), "--frames", "1", "--no-refine", "--quiet"]) == 0
+    assert rc.main([str(video), "--checkpoint", str(ckpt), "--views", "2", "--no-refine", "--quiet"]) == 0
     out = tmp_path / "clip_reconstruction"
     assert np.load(out / "depth" / "000003.npy").shape == (H, W)
     assert not (out / "poses_unrefined.txt").exists() and len(read_tum(out / "poses.txt")[1]) == 4
@@ -231,10 +233,10 @@ def test_without_weights_a_fresh_model_runs_with_a_loud_warning(data, tmp_path, 
         str(seq_dir),
         "--out",
         str(out),
-        "--max-frames",
-        "3",
         "--frames",
-        "1",
+        "3",
+        "--views",
+        "2",
         "--size",
         "64x64",
         "--quiet",
@@ -272,7 +274,7 @@ def _bad_case(root: Path, seq_dir: Path, ckpt: Path, case: str) -> tuple[list[st
         shutil.copytree(seq_dir / "images", bare / "images")
         return [str(bare), "--checkpoint", str(ckpt)], "--estimate-intrinsics"
     if case == "too few frames":
-        return [str(seq_dir), "--checkpoint", str(ckpt), "--frames", "10"], "need at least 11"
+        return [str(seq_dir), "--checkpoint", str(ckpt), "--views", "11"], "needs at least 11"
     raise AssertionError(case)
 
 
@@ -292,28 +294,36 @@ def test_bad_input_exits_2_with_one_message_and_no_output(data, tmp_path, capsys
     _no_leftovers(tmp_path, "result")
 
 
-def test_a_failure_while_writing_leaves_no_output(data, tmp_path, monkeypatch):
+def test_a_failure_while_writing_leaves_no_output(data, tmp_path, monkeypatch, capsys):
     _, seq_dir, ckpt = data
 
     def broken(*args, **kwargs):
         raise OSError("disk full")
 
     monkeypatch.setattr(pipeline, "write_colmap_model", broken)
-    with pytest.raises(OSError, match="disk full"):
-        rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--out", str(tmp_path / "result"), "--quiet"])
+    code = rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--out", str(tmp_path / "result"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == ["error: disk full"]
     _no_leftovers(tmp_path, "result")
 
 
-def test_an_existing_output_needs_overwrite(data, tmp_path, capsys):
+def test_an_existing_output_needs_overwrite_and_only_ours_is_replaced(data, tmp_path, capsys):
     _, seq_dir, ckpt = data
     out = tmp_path / "result"
-    out.mkdir()
+    args = [str(seq_dir), "--checkpoint", str(ckpt), "--out", str(out), "--frames", "3", "--quiet"]
+    assert rc.main(args) == 0
     (out / "old.txt").write_text("x")
-    args = [str(seq_dir), "--checkpoint", str(ckpt), "--out", str(out), "--max-frames", "3", "--quiet"]
     assert rc.main(args) == 2 and "--overwrite" in capsys.readouterr().err
     assert rc.main([*args, "--overwrite"]) == 0
     assert not (out / "old.txt").exists() and (out / "cloud.ply").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".result.")]  # no temporary folder left
+    # a folder this tool did not write is never replaced, --overwrite or not
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    code = rc.main([*args[:3], "--out", str(mine), "--overwrite", "--quiet"])
+    assert code == 2 and "not written by this tool" in capsys.readouterr().err
+    assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
 
 
 @pytest.mark.slow

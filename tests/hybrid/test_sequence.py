@@ -14,7 +14,8 @@ from hybrid.cli import run_command
 from hybrid.data.readers import read_intrinsics, read_sequence
 from hybrid.data.sequence import Sequence
 from hybrid.data.writer import SequenceWriter, write_sequence
-from hybrid.errors import SequenceError
+from hybrid.errors import OutputError, SequenceError
+from hybrid.outputs import MARKER
 
 H, W, N = 24, 32, 4
 K = np.array([[40.25, 0.0, 15.3], [0.0, 41.5, 11.7], [0.0, 0.0, 1.0]])
@@ -51,6 +52,7 @@ def folder(tmp_path, data):
 def test_round_trip(folder, data):
     images, depths, T, mask = data
     assert sorted(p.name for p in folder.iterdir()) == [
+        MARKER,  # written by this tool: --overwrite may replace it
         "depth",
         "images",
         "intrinsics.txt",
@@ -324,7 +326,7 @@ def test_write_sequence_count_mismatch_leaves_nothing(tmp_path, data):
 def test_existing_target_needs_overwrite(tmp_path, data):
     images = data[0]
     target = write_sequence(tmp_path / "out", images[:2], K)
-    with pytest.raises(SequenceError, match="overwrite"):
+    with pytest.raises(OutputError, match="overwrite"):
         write_sequence(target, images, K)
     assert len(read_sequence(target)) == 2  # untouched
     write_sequence(target, images, K, overwrite=True)

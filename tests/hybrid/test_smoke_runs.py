@@ -107,12 +107,12 @@ def _check_learns(run_dir: Path) -> None:
         "config.toml",
         "summary.json",
         "log.jsonl",
-        "checkpoints/last.pt",
-        "checkpoints/teacher_last.pt",
+        "checkpoints/student.pt",
+        "checkpoints/teacher.pt",
     ):
         assert (run_dir / name).exists(), name
     assert list((run_dir / "tb").glob("events.out.tfevents.*")), "no TensorBoard event file"
-    ckpt = load_checkpoint(run_dir / "checkpoints" / "last.pt", kind="student")
+    ckpt = load_checkpoint(run_dir / "checkpoints" / "student.pt", kind="student")
     assert ckpt["step"] == 10 and len(ckpt["depth_range"]) == 2
     cfg = make_config("smoke")
     ds = TripletDataset(
@@ -134,8 +134,8 @@ def _check_learns(run_dir: Path) -> None:
 
 
 def _check_pose_net_starts_from_the_teacher(run_dir: Path) -> None:
-    ckpt = load_checkpoint(run_dir / "checkpoints" / "last.pt", kind="student")["model"]
-    teacher = load_checkpoint(run_dir / "checkpoints" / "teacher_last.pt", kind="teacher")["model"]
+    ckpt = load_checkpoint(run_dir / "checkpoints" / "student.pt", kind="student")["model"]
+    teacher = load_checkpoint(run_dir / "checkpoints" / "teacher.pt", kind="teacher")["model"]
     # weights only: BatchNorm statistics move fast and say nothing about the initialisation
     keys = [
         k for k in ckpt if k.startswith("pose_net.") and ckpt[k].is_floating_point() and "running_" not in k

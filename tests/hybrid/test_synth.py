@@ -61,7 +61,8 @@ def test_cli_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "busy"
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    with pytest.raises(SystemExit) as e:
-        synth.main([str(out), "--frames", "1", "--size", "32x24", "--quiet"])
-    assert e.value.code == 2 and "--overwrite" in capsys.readouterr().err
-    assert (out / "keep.txt").exists()
+    assert synth.main([str(out), "--frames", "1", "--size", "32x24", "--quiet"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert synth.main([str(out), "--frames", "1", "--size", "32x24", "--quiet", "--overwrite"]) == 2
+    assert "not written by this tool" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from hybrid.checkpoint import load_checkpoint
-from hybrid.config import make_config
+from hybrid.config import make_config, to_toml
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
 from hybrid.models import build_student
@@ -62,8 +62,8 @@ def test_resume_continues_exactly(tmp_path):
     assert sorted(b) == [1, 2, 3, 4, 5, 6]
     for step in (4, 5, 6):
         assert b[step] == pytest.approx(a[step], rel=1e-5, abs=1e-7), (step, a, b)
-    wa = load_checkpoint(full / "checkpoints" / "last.pt")["model"]
-    wb = load_checkpoint(part / "checkpoints" / "last.pt")["model"]
+    wa = load_checkpoint(full / "checkpoints" / "student.pt")["model"]
+    wb = load_checkpoint(part / "checkpoints" / "student.pt")["model"]
     assert all(torch.allclose(wa[k].float(), wb[k].float(), atol=1e-5) for k in wa)
 
 
@@ -99,10 +99,11 @@ def test_torchrun_two_processes_hold_the_same_weights(tmp_path):
 
 
 def test_bad_inputs_fail_clearly(tmp_path, capsys):
-    out = str(tmp_path / "run")
+    out = str(tmp_path / "runs" / "run")
+    (tmp_path / "empty").mkdir()
     cases = [
         (["--data", str(tmp_path / "missing")], "does not exist"),
-        (["--data", str(tmp_path)], "no images"),
+        (["--data", str(tmp_path / "empty")], "no images"),
         (["--data", "synthetic", "--set", "loss.nonsense=1"], "no such config key"),
         (["--data", "synthetic", "--set", "data.synth_frames=2"], "at least 3"),
         (
@@ -114,7 +115,7 @@ def test_bad_inputs_fail_clearly(tmp_path, capsys):
                 "--set",
                 "model.pose_init=teacher",
             ],
-            "teacher_last.pt",
+            "teacher.pt",
         ),
     ]
     for extra, message in cases:
@@ -149,8 +150,9 @@ def test_checkpoint_of_another_model_is_refused(tmp_path, capsys):
     other = build_student(make_config("smoke", overrides=["model.num_bins=24"]))
     run = tmp_path / "r2"
     save_checkpoint(
-        run / "checkpoints" / "last.pt", {"kind": "student", "model": other.state_dict(), "step": 1}
+        run / "checkpoints" / "student_state.pt", {"kind": "student", "model": other.state_dict(), "step": 1}
     )
+    (run / "config.toml").write_text(to_toml(make_config("smoke")))
     code = main(
         [
             "--preset",

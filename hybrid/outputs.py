@@ -1,0 +1,168 @@
+"""Output folders that never cost a user data.
+
+Every folder a command writes (a reconstruction, a rendered sequence, a training run) follows one set of
+rules (:func:`check_output`):
+
+- it may not be, contain, or lie inside one of the command's inputs;
+- an existing non-empty folder is replaced only with ``overwrite``, and only when this tool wrote it: each
+  output folder carries a marker file (:data:`MARKER`) saying which command wrote it and when; a folder
+  without one is never deleted;
+- its parent must be writable, which is checked before any work starts.
+
+Folders that are written in one go are built in a hidden temporary folder beside the target and moved into
+place at the end (:func:`finish_output`), so a failure or Ctrl-C leaves nothing that looks complete. They get
+the permissions of the user's umask (``tempfile.mkdtemp`` alone would leave them 0700).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Iterable
+from pathlib import Path
+
+from hybrid.errors import OutputError
+
+__all__ = [
+    "MARKER",
+    "check_output",
+    "check_apart_from_inputs",
+    "check_writable",
+    "read_marker",
+    "write_marker",
+    "temporary_output",
+    "finish_output",
+]
+
+logger = logging.getLogger(__name__)
+
+MARKER = ".endo-lpm-output.json"
+
+
+def read_marker(folder: str | os.PathLike) -> dict | None:
+    """The marker of a folder this tool wrote (``{"written_by", "created"}``), or None."""
+    path = Path(folder) / MARKER
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_marker(folder: str | os.PathLike, written_by: str) -> None:
+    """Mark ``folder`` as written by the command ``written_by`` (e.g. ``hybrid.reconstruct``)."""
+    created = time.strftime("%Y-%m-%d %H:%M:%S")
+    (Path(folder) / MARKER).write_text(json.dumps({"written_by": written_by, "created": created}) + "\n")
+
+
+def _inside(a: Path, b: Path) -> bool:
+    """True when ``a`` is ``b`` or lies inside it (both resolved)."""
+    return a == b or b in a.parents
+
+
+def check_apart_from_inputs(path: str | os.PathLike, inputs: Iterable[str | os.PathLike]) -> None:
+    """Raise :class:`OutputError` when the output ``path`` is, contains or lies inside one of ``inputs``."""
+    out = Path(path).absolute()
+    resolved = out.resolve()
+    for item in inputs:
+        inp = Path(item).absolute().resolve()
+        if _inside(resolved, inp):
+            where = "is" if resolved == inp else "lies inside"
+            raise OutputError(f"{out}: the output folder {where} the input {item}; choose a folder elsewhere")
+        if _inside(inp, resolved):
+            raise OutputError(
+                f"{out}: the output folder contains the input {item}; choose a folder elsewhere"
+            )
+
+
+def check_writable(path: str | os.PathLike) -> None:
+    """Raise :class:`OutputError` unless a file can be created in ``path`` (or in the nearest folder above it
+    that exists). It tries, rather than asking ``os.access``: permissions are not all there is (a read-only
+    file system, a full disk, an administrator's account)."""
+    out = Path(path).absolute()
+    parent = next((p for p in [out, *out.parents] if p.exists()), None)
+    if parent is None or not parent.is_dir():
+        raise OutputError(f"{out}: cannot write there ({parent} is not a folder)")
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as e:
+        raise OutputError(f"{out}: cannot write there ({parent}: {e.strerror or e})") from None
+
+
+def check_output(
+    path: str | os.PathLike,
+    written_by: str,
+    inputs: Iterable[str | os.PathLike] = (),
+    overwrite: bool = False,
+    flag: str = "--overwrite",
+) -> None:
+    """Raise :class:`OutputError` unless ``path`` may receive the output of ``written_by`` (see the module
+    docstring). ``flag`` is how the caller's users ask to overwrite (named in the messages)."""
+    check_apart_from_inputs(path, inputs)
+    out = Path(path).absolute()
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(p.name != MARKER for p in out.iterdir()):  # only a marker: an unfinished start
+        marker = read_marker(out)
+        if not overwrite:
+            what = (
+                f"written by {marker['written_by']} on {marker['created']}"
+                if marker
+                else "not written by this tool"
+            )
+            raise OutputError(
+                f"{out}: folder exists and is not empty ({what}); pass {flag} to replace it or choose another folder"
+            )
+        if marker is None:
+            raise OutputError(
+                f"{out}: folder exists and was not written by this tool (no {MARKER}), so {flag} does not "
+                "replace it; choose another folder or delete it yourself"
+            )
+    check_writable(out)
+
+
+def temporary_output(path: str | os.PathLike) -> Path:
+    """A new hidden folder beside ``path`` to build the output in (removed by the caller on failure)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)
+    return tmp
+
+
+def _count_files(folder: Path) -> int:
+    return sum(len(files) for _, _, files in os.walk(folder))
+
+
+def finish_output(tmp: Path, path: str | os.PathLike, written_by: str) -> Path:
+    """Mark ``tmp`` and move it to ``path``; an existing ``path`` (checked by :func:`check_output`, marked)
+    is replaced, with a log line saying what is removed."""
+    path = Path(path)
+    write_marker(tmp, written_by)
+    old = None
+    if path.exists():
+        marker = read_marker(path)
+        if path.is_dir() and any(path.iterdir()) and marker is None:  # appeared meanwhile, not ours
+            raise OutputError(
+                f"{path}: a folder not written by this tool appeared there; nothing was replaced"
+            )
+        if marker:
+            logger.warning(
+                "replacing %s (written by %s on %s, %d files)",
+                path,
+                marker["written_by"],
+                marker["created"],
+                _count_files(path),
+            )
+        old = path.with_name(f".{path.name}.{os.getpid()}.old")
+        os.rename(path, old)
+    os.rename(tmp, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return path
