@@ -65,7 +65,9 @@ def evaluate(opts: EvaluateOptions) -> dict:
     check_writable(rec.path)  # before any work: the metrics must have somewhere to go
     gt_path, rec_path = Path(opts.gt).absolute().resolve(), rec.path.absolute().resolve()
     if gt_path == rec_path or rec_path in gt_path.parents:
-        raise EvaluationError(f"{opts.gt}: is the reconstruction folder (or lies in it), not its ground truth")
+        raise EvaluationError(
+            f"{opts.gt}: is the reconstruction folder (or lies in it), not its ground truth"
+        )
     gt = read_ground_truth(opts.gt, n, tuple(info["input_size"]))
     check_same_frames(rec, gt)
     seq = gt.sequence

@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from contextlib import closing
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -178,21 +179,23 @@ def _run_and_write(
     vis_range = None
     inference = None
     net_t0 = time.perf_counter()
-    for i, res in run_inference(loaded.model, plan, V, device, skip, opts.progress):
-        inference = res["inference"]
-        depth = res["depth_full"]
-        np.save(tmp / "depth" / f"{i:06d}.npy", depth)
-        valid = depth > 0
-        if vis_range is None and valid.any():  # one colour scale for the whole sequence (no flicker)
-            vis_range = (float(np.percentile(depth[valid], 2)), float(np.percentile(depth[valid], 98)))
-        vis = colorize_depth(depth, *(vis_range or (None, None)), mask=plan.mask)
-        cv2.imwrite(str(tmp / "depth_vis" / f"{i:06d}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
-        medians.append(float(np.median(depth[valid])) if valid.any() else np.nan)
-        signatures.append(frame_signature(seq.image(i)))
-        if i in preview_idx:
-            x0, y0, cw, ch = plan.crop  # the preview drops the black border around a round field of view
-            preview_images.append(seq.image(i)[y0 : y0 + ch, x0 : x0 + cw])
-            preview_depths.append(vis[y0 : y0 + ch, x0 : x0 + cw])
+    with closing(run_inference(loaded.model, plan, V, device, skip, opts.progress)) as frames:
+        for i, res in frames:
+            inference = res["inference"]
+            depth = res["depth_full"]
+            np.save(tmp / "depth" / f"{i:06d}.npy", depth)
+            valid = depth > 0
+            if vis_range is None and valid.any():  # one colour scale for the whole sequence (no flicker)
+                vis_range = (float(np.percentile(depth[valid], 2)), float(np.percentile(depth[valid], 98)))
+            vis = colorize_depth(depth, *(vis_range or (None, None)), mask=plan.mask)
+            cv2.imwrite(str(tmp / "depth_vis" / f"{i:06d}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
+            medians.append(float(np.median(depth[valid])) if valid.any() else np.nan)
+            image = seq.image(i)
+            signatures.append(frame_signature(image))
+            if i in preview_idx:
+                x0, y0, cw, ch = plan.crop  # the preview drops the black border around a round field of view
+                preview_images.append(image[y0 : y0 + ch, x0 : x0 + cw])
+                preview_depths.append(vis[y0 : y0 + ch, x0 : x0 + cw])
     stream_seconds = time.perf_counter() - net_t0
     unrefined = np.stack(inference.poses)
     times = dict(inference.times)

@@ -100,16 +100,20 @@ def run_inference(
 ) -> Iterator[tuple[int, dict]]:
     """Yield ``(i, result)`` per frame, where result is ``SequenceInference.push``'s dict plus ``depth_full``
     (float32 at the input resolution). The ``SequenceInference`` is the generator's ``inference`` attribute
-    after the first frame; see ``reconstruct`` for the usage."""
+    after the first frame; see ``reconstruct`` for the usage. Close the generator (``contextlib.closing``)
+    when leaving early, so that its progress bar ends its line at once."""
     from tqdm import tqdm
 
     inference = SequenceInference(model, plan.K_net, num_sources, device, skip_deltas)
     n = len(plan.net_sequence)
-    for i in tqdm(range(n), desc=desc, unit="frame", disable=not progress, file=sys.stderr, mininterval=0.5):
-        result = inference.push(plan.network_image(i))
-        result["depth_full"] = plan.depth_to_full(result["depth"])
-        result["inference"] = inference
-        yield i, result
+    with tqdm(
+        range(n), desc=desc, unit="frame", disable=not progress, file=sys.stderr, mininterval=0.5
+    ) as bar:
+        for i in bar:
+            result = inference.push(plan.network_image(i))
+            result["depth_full"] = plan.depth_to_full(result["depth"])
+            result["inference"] = inference
+            yield i, result
 
 
 def refine_trajectory(edges: dict, initial: np.ndarray) -> np.ndarray:

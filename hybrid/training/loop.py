@@ -199,44 +199,45 @@ class Loop:
         t0 = time.perf_counter()
         done = start
         step_module.train()
-        for step, epoch, batch in self.batches(batch_size, start):
-            if step >= total_steps:
-                break
-            loss = wrapped(_to(batch, self.device))
-            if not torch.isfinite(loss):
-                bar.close()
-                raise TrainingError(
-                    f"{label}: loss is {loss.item()} at step {step} (terms: {step_module.log}); stopping. "
-                    f"The last good checkpoint is kept in {self.ckpt_dir}"
-                )
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.optim.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
-            optim.step()
-            sched.step()
-            done = step + 1
-            if self.d.main:
-                rate = (done - start) / max(time.perf_counter() - t0, 1e-9)
-                bar.set_postfix(loss=f"{loss.item():.4f}", it_s=f"{rate:.2f}")
-                bar.update(1)
-            if done % cfg.log_every == 0 or done == total_steps:
-                self.log(
-                    label,
-                    done,
-                    {
-                        **step_module.log,
-                        "loss": float(loss.detach()),
-                        "lr": optim.param_groups[0]["lr"],
-                        "epoch": epoch,
-                    },
-                )
-            if done % cfg.checkpoint_every == 0 or done == total_steps:
-                save(done)
-            if on_step is not None:
-                on_step(done)
-                step_module.train()
-        bar.close()
+        try:
+            for step, epoch, batch in self.batches(batch_size, start):
+                if step >= total_steps:
+                    break
+                loss = wrapped(_to(batch, self.device))
+                if not torch.isfinite(loss):
+                    raise TrainingError(
+                        f"{label}: loss is {loss.item()} at step {step} (terms: {step_module.log}); stopping. "
+                        f"The last good checkpoint is kept in {self.ckpt_dir}"
+                    )
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.optim.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
+                optim.step()
+                sched.step()
+                done = step + 1
+                if self.d.main:
+                    rate = (done - start) / max(time.perf_counter() - t0, 1e-9)
+                    bar.set_postfix(loss=f"{loss.item():.4f}", it_s=f"{rate:.2f}")
+                    bar.update(1)
+                if done % cfg.log_every == 0 or done == total_steps:
+                    self.log(
+                        label,
+                        done,
+                        {
+                            **step_module.log,
+                            "loss": float(loss.detach()),
+                            "lr": optim.param_groups[0]["lr"],
+                            "epoch": epoch,
+                        },
+                    )
+                if done % cfg.checkpoint_every == 0 or done == total_steps:
+                    save(done)
+                if on_step is not None:
+                    on_step(done)
+                    step_module.train()
+        finally:  # also on Ctrl-C: the bar ends its line before the message that follows
+            bar.close()
         return done
 
 

@@ -188,11 +188,11 @@ def run_training(opts: TrainOptions) -> dict:
     if opts.stage not in STAGES:
         raise TrainingError(f"unknown stage {opts.stage!r} (known: {', '.join(STAGES)})")
     run_dir = Path(opts.out)
+    if int(os.environ.get("RANK", 0)) == 0:
+        prepare_run_dir(opts)  # first: a wrong --out is told at once, before the data is read
     cfg = resolve_config(opts)
     device = pick_device(opts.device, int(os.environ.get("LOCAL_RANK", 0)))
     d = init_distributed(device)
-    if d.main:
-        prepare_run_dir(opts)  # before the data: a wrong --out is told at once
     torch.manual_seed(cfg.seed + d.rank)
     np.random.seed(cfg.seed + d.rank)
     sequences = load_sequences(opts.data, cfg)
