@@ -17,28 +17,16 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from geometry.camera import read_tum  # noqa: E402
 from geometry.pointcloud import read_ply  # noqa: E402
 from hybrid.data.readers import read_sequence  # noqa: E402
 from hybrid.reconstruction.pipeline import ReconstructOptions, reconstruct  # noqa: E402
 from hybrid.reconstruction.report import INFO_NAME  # noqa: E402
+from hybrid.report import cloud_view  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SINUS = REPO.parent / "shared" / "data" / "sinus-liu-seg13"
-
-
-def cloud_view(points: np.ndarray, colours: np.ndarray | None, ax, tilt_deg: float = 35.0) -> None:
-    """The cloud from an oblique viewpoint above the first camera: rotated about x, orthographic, far first."""
-    c, s = np.cos(np.radians(tilt_deg)), np.sin(np.radians(tilt_deg))
-    p = points @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]]).T
-    order = np.argsort(-p[:, 2])
-    rgb = None if colours is None else colours[order] / 255.0
-    ax.scatter(p[order, 0], p[order, 1], c=rgb, s=0.6, linewidths=0)
-    ax.invert_yaxis()
-    ax.set_aspect("equal")
-    ax.axis("off")
 
 
 def figure(recon: Path, sequence: Path, frame: int, out: Path) -> Path:

@@ -19,7 +19,17 @@ import numpy as np
 from geometry.files import write_text_atomic
 from hybrid.data.sequence import Sequence
 
-__all__ = ["colorize_depth", "image_grid", "trajectory_figure", "HtmlReport", "png_bytes", "sequence_report"]
+__all__ = [
+    "colorize_depth",
+    "depth_colour_bar",
+    "cloud_view",
+    "cloud_figure",
+    "image_grid",
+    "trajectory_figure",
+    "HtmlReport",
+    "png_bytes",
+    "sequence_report",
+]
 
 
 def colorize_depth(
@@ -47,6 +57,64 @@ def colorize_depth(
     return rgb
 
 
+def _figure_bytes(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def depth_colour_bar(vmin: float, vmax: float, units: str, width: float = 6.0) -> bytes:
+    """PNG of the colour scale of :func:`colorize_depth` from ``vmin`` to ``vmax`` (its 2nd-98th percentile
+    range), labelled in ``units``; ticks at evenly spaced depths (the colours run in inverse depth)."""
+    plt = _pyplot()
+    ramp_depth = np.linspace(vmin, vmax, 256, dtype=np.float32)[None].repeat(12, 0)
+    fig, ax = plt.subplots(figsize=(width, 0.9))
+    ax.imshow(colorize_depth(ramp_depth, vmin, vmax), aspect="auto", extent=(vmin, vmax, 0, 1))
+    ax.set_yticks([])
+    ax.set_xlabel(f"depth ({units}); near = bright")
+    fig.tight_layout()
+    return _figure_bytes(fig)
+
+
+def cloud_view(points: np.ndarray, colours: np.ndarray | None, ax, tilt_deg: float = 35.0, max_points=60000):
+    """Draw the cloud on a matplotlib axis, seen from above the first camera: rotated ``tilt_deg`` about x,
+    orthographic, far points first (at most ``max_points``, evenly subsampled)."""
+    points = np.asarray(points, dtype=np.float64)
+    step = max(1, len(points) // max_points)
+    points = points[::step]
+    colours = None if colours is None else np.asarray(colours)[::step]
+    c, s = np.cos(np.radians(tilt_deg)), np.sin(np.radians(tilt_deg))
+    p = points @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]]).T
+    order = np.argsort(-p[:, 2])
+    rgb = None if colours is None else colours[order] / 255.0
+    ax.scatter(p[order, 0], p[order, 1], c=rgb, s=0.6, linewidths=0)
+    ax.invert_yaxis()
+    ax.set_aspect("equal")
+    ax.axis("off")
+
+
+def cloud_figure(points: np.ndarray, colours: np.ndarray | None, title: str = "") -> bytes:
+    """PNG of :func:`cloud_view`."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 5))
+    cloud_view(points, colours, ax)
+    ax.set_title(title)
+    fig.tight_layout()
+    return _figure_bytes(fig)
+
+
 def image_grid(images: SequenceABC[np.ndarray], cols: int = 5, pad: int = 2) -> np.ndarray:
     """Tile RGB uint8 images of one size into a grid (row-major), separated by ``pad`` white pixels."""
     if not images:
@@ -72,11 +140,7 @@ def png_bytes(image: np.ndarray) -> bytes:
 
 def trajectory_figure(trajectories: Mapping[str, np.ndarray], title: str = "Camera trajectory") -> bytes:
     """Top and side views of camera centres ``N,3`` per named trajectory, as PNG bytes (matplotlib, Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9, 4))
     for name, xyz in trajectories.items():
         xyz = np.asarray(xyz)
@@ -92,10 +156,7 @@ def trajectory_figure(trajectories: Mapping[str, np.ndarray], title: str = "Came
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{title} (black dot: first frame)")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    return buf.getvalue()
+    return _figure_bytes(fig)
 
 
 class HtmlReport:
@@ -118,6 +179,14 @@ class HtmlReport:
             f'<figure><img src="data:image/png;base64,{b64}" style="max-width:100%">'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>"
         )
+
+    def links(self, items: SequenceABC[tuple[str, str]]) -> None:
+        """A list of links ``(relative path, what it is)`` to files beside the report."""
+        lis = "".join(
+            f'<li><a href="{html.escape(href)}">{html.escape(href)}</a>: {html.escape(what)}</li>'
+            for href, what in items
+        )
+        self._parts.append(f"<ul>{lis}</ul>")
 
     def table(self, header: SequenceABC[str], rows: SequenceABC[SequenceABC[object]]) -> None:
         def cell(v: object) -> str:

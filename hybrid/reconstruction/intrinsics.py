@@ -15,15 +15,25 @@ from geometry.sfm import SfmError, run_colmap
 from hybrid.data.sequence import Sequence
 from hybrid.errors import ReconstructionError
 
-__all__ = ["estimate_intrinsics"]
+__all__ = ["estimate_intrinsics", "MEASURED_ACCURACY", "PLAUSIBLE_HFOV_DEG"]
 
 logger = logging.getLogger(__name__)
+
+
+# What experiments/self_calibration.py measured (experiments/results/self_calibration.json), quoted with
+# every estimate so that a user knows how far to trust it.
+MEASURED_ACCURACY = (
+    "on 4 rendered test sequences (30 frames, 320x256, endoscopic texture) the focal length came within "
+    "1-14% of the truth (median 6%) with SIMPLE_PINHOLE (SIMPLE_RADIAL: 0.3-32%, median 10%); on the real "
+    "sinus frames, whose camera barely moves, it was 6 times too long"
+)
+PLAUSIBLE_HFOV_DEG = (45.0, 150.0)  # endoscopes see 70-140 degrees; outside this the estimate is suspect
 
 
 def estimate_intrinsics(
     seq: Sequence,
     work_dir: str | os.PathLike,
-    camera_model: str = "SIMPLE_RADIAL",
+    camera_model: str = "SIMPLE_PINHOLE",
     max_frames: int = 60,
     max_size: int = 1024,
     num_threads: int = 2,
@@ -31,7 +41,12 @@ def estimate_intrinsics(
 ) -> tuple[np.ndarray, dict]:
     """Estimate K by COLMAP self-calibration: SIFT, sequential matching and incremental mapping with the focal
     length (and the radial term of SIMPLE_RADIAL) refined by bundle adjustment; principal point fixed at the
-    image centre. Returns K (3x3, pixels of ``seq``'s frames, pixel centres at integers) and a summary.
+    image centre. Returns K (3x3, pixels of ``seq``'s frames, pixel centres at integers) and a summary with
+    how sure it is: the frames registered, the horizontal field of view and whether an endoscope could have
+    it, and what the method measured on scenes with a known K (:data:`MEASURED_ACCURACY`).
+
+    SIMPLE_PINHOLE is the default: on rendered, distortion-free frames SIMPLE_RADIAL traded the focal length
+    against a spurious distortion (``experiments/self_calibration.py``).
 
     At most ``max_frames`` frames (evenly subsampled) go to COLMAP, shrunk so that their larger side is at
     most ``max_size`` (``geometry.sfm.run_colmap`` with ``K=None``). Only the pinhole part is used
@@ -77,14 +92,26 @@ def estimate_intrinsics(
     if len(res.registered) < 3:
         raise ReconstructionError(failure)
     K = resize_intrinsics(res.K, (size[1], size[0]), (H, W))
+    hfov = math.degrees(2 * math.atan(W / (2 * K[0, 0])))
+    lo, hi = PLAUSIBLE_HFOV_DEG
     info = {
         "method": f"COLMAP self-calibration ({camera_model}, focal refined by bundle adjustment)",
         "camera_params": [float(v) for v in res.camera_params],
         "registered": len(res.registered),
         "frames_used": len(indices),
         "colmap_size": list(size),
+        "hfov_deg": hfov,
+        "plausible": lo <= hfov <= hi,
+        "accuracy": MEASURED_ACCURACY,
     }
-    if camera_model == "SIMPLE_RADIAL" and abs(float(res.extra_params[0])) > 0.05:
+    if not info["plausible"]:
+        info["warning"] = (
+            f"the estimated horizontal field of view, {hfov:.0f} degrees, is outside what endoscopes see "
+            f"({lo:.0f}-{hi:.0f}): the estimate is probably wrong (too little camera motion?); provide "
+            "intrinsics.txt"
+        )
+        logger.warning(info["warning"])
+    elif camera_model == "SIMPLE_RADIAL" and abs(float(res.extra_params[0])) > 0.05:
         info["warning"] = (
             f"radial distortion k1 = {float(res.extra_params[0]):.3f} is large; the network assumes undistorted "
             "frames, so undistort them first for accurate geometry"

@@ -15,7 +15,7 @@ input; ``hybrid.outputs`` has the rules) receives::
     poses_unrefined.txt   the chained network poses (only with refinement)
     cloud.ply             fused, coloured, voxel-downsampled cloud (binary PLY: MeshLab, Open3D, CloudCompare)
     sparse/               COLMAP model (cameras/images/points3D .bin, written by pycolmap): poses + cloud
-    preview.png, trajectory.png, report.html, reconstruction.json
+    preview.png, cloud.png, trajectory.png, report.html, reconstruction.json
 
 Units: self-supervised monocular depth has no metric scale, so depth and translations are in the model's own
 units (nominally mm, since training starts the depth range in mm, but only up to an unknown scale);
@@ -51,7 +51,7 @@ from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
 from hybrid.reconstruction.intrinsics import estimate_intrinsics
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
-from hybrid.report import colorize_depth, trajectory_figure
+from hybrid.report import cloud_figure, colorize_depth, trajectory_figure
 
 __all__ = ["REFINE_DEFAULT", "ReconstructOptions", "default_out_dir", "reconstruct"]
 
@@ -59,7 +59,7 @@ logger = logging.getLogger(__name__)
 
 WRITTEN_BY = "hybrid.reconstruct"
 # Pose-graph refinement by default? Chosen from experiments/pose_graph_refinement (README, "Results").
-REFINE_DEFAULT = True
+REFINE_DEFAULT = False
 
 
 def default_out_dir(sequence_path: Path) -> Path:
@@ -138,9 +138,11 @@ def reconstruct(opts: ReconstructOptions) -> dict:
             shutil.rmtree(tmp / "_intrinsics", ignore_errors=True)
             intrinsics = {"source": "ESTIMATED by " + est["method"], **est}
             warnings.append(
-                f"intrinsics were estimated by COLMAP self-calibration ({est['registered']} frames registered): "
-                f"fx {K_est[0, 0]:.1f}, fy {K_est[1, 1]:.1f}, cx {K_est[0, 2]:.1f}, cy {K_est[1, 2]:.1f} px"
-                + (f"; {est['warning']}" if "warning" in est else "")
+                f"intrinsics were estimated by COLMAP self-calibration ({est['registered']} of "
+                f"{est['frames_used']} frames registered): fx {K_est[0, 0]:.1f}, fy {K_est[1, 1]:.1f}, "
+                f"cx {K_est[0, 2]:.1f}, cy {K_est[1, 2]:.1f} px, a horizontal field of view of "
+                f"{est['hfov_deg']:.0f} degrees. How sure: {est['accuracy']}"
+                + (f". {est['warning']}" if "warning" in est else "")
             )
             logger.warning(warnings[-1])
             seq = replace(seq, K=K_est)
@@ -223,6 +225,9 @@ def _run_and_write(
     except ValueError as e:
         raise ReconstructionError(f"{path}: {e}") from None
     write_ply(tmp / "cloud.ply", points, colours)
+    (tmp / "cloud.png").write_bytes(
+        cloud_figure(points, colours, "fused cloud, seen from above the first camera")
+    )
     times["cloud"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -13,11 +13,26 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hybrid.report import HtmlReport, image_grid
+from hybrid.report import HtmlReport, depth_colour_bar, image_grid
 
-__all__ = ["INFO_NAME", "build_report", "render_report", "preview_image"]
+__all__ = ["INFO_NAME", "OUTPUT_FILES", "build_report", "render_report", "preview_image"]
 
 INFO_NAME = "reconstruction.json"
+OUTPUT_FILES = (
+    ("depth/", "depth maps, float32 .npy at the input resolution (model units)"),
+    ("depth_vis/", "the depth maps in colour"),
+    ("poses.txt", "camera poses, TUM world_from_camera"),
+    ("poses_unrefined.txt", "the chained network poses before the pose graph"),
+    ("cloud.ply", "fused point cloud (binary PLY)"),
+    ("sparse/", "COLMAP model: cameras, images and points3D .bin"),
+    ("reconstruction.json", "settings, timings, warnings, the model used"),
+    ("metrics.json", "the evaluation's metrics (hybrid.evaluate)"),
+    ("colmap/", "COLMAP's own reconstruction (hybrid.evaluate --colmap)"),
+    ("preview.png", "frames and depth"),
+    ("cloud.png", "a view of the cloud"),
+    ("trajectory.png", "camera centres"),
+    ("evaluation.png", "trajectories aligned to the reference (hybrid.evaluate)"),
+)
 
 
 def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
@@ -49,12 +64,29 @@ def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
         ),
     ]
     rep.table(["setting", "value"], rows)
-    rep.table(["part", "seconds (all frames)"], [(k, float(v)) for k, v in info["timings"].items()])
+    timings = dict(info["timings"])
+    wall = timings.pop("wall", None)
+    rep.table(
+        ["part", "seconds (all frames)"],
+        [(k, float(v)) for k, v in timings.items()] + ([("total (wall clock)", float(wall))] if wall else []),
+    )
+    rep.heading("Files", 2)
+    rep.links([(name, what) for name, what in OUTPUT_FILES if (recon_dir / name).exists()])
     if (recon_dir / "preview.png").is_file():
         rep.heading("Depth", 2)
         rep.image(
             (recon_dir / "preview.png").read_bytes(),
             "frames (top) and predicted depth (bottom; bright = near)",
+        )
+        if info.get("depth_vis_range"):
+            lo, hi = info["depth_vis_range"]
+            rep.image(
+                depth_colour_bar(lo, hi, "model units, nominally mm"), "colour scale of every depth picture"
+            )
+    if (recon_dir / "cloud.png").is_file():
+        rep.heading("Point cloud", 2)
+        rep.image(
+            (recon_dir / "cloud.png").read_bytes(), f"cloud.ply, {info['cloud']['num_points']:,} points"
         )
     if (recon_dir / "trajectory.png").is_file():
         rep.heading("Trajectory", 2)

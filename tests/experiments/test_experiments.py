@@ -13,10 +13,12 @@ from experiments import (
     accuracy_synthetic,
     loss_landscape,
     param_counts,
+    pose_graph_refinement,
     pose_oracle,
     probe_cost_volume,
     probe_student,
     readme_figure,
+    self_calibration,
     two_view_pose,
 )
 from hybrid.checkpoint import save_checkpoint
@@ -161,3 +163,32 @@ def test_readme_figure_on_a_round_field_of_view(checkpoints, tmp_path):
     assert readme_figure.main(args + ["--out", str(out)]) == out
     image = plt.imread(out)
     assert image.shape[1] > 3 * image.shape[0] and image.std() > 0.05  # four panels, not blank
+
+
+def test_pose_graph_refinement(checkpoints, tmp_path):
+    student, _ = checkpoints
+    args = [
+        student.as_posix(),
+        "--sequences",
+        "1",
+        "--frames",
+        "6",
+        "--sinus",
+        "",
+        "--out",
+        str(tmp_path / "r.json"),
+    ]
+    report = pose_graph_refinement.main(args + ["--threads", "1"])
+    row = report["rows"][0]
+    assert row["frames"] == 6 and row["chained"]["ate_rmse"] > 0 and row["refined"]["ate_rmse"] > 0
+    assert report["refinement_lowers_ate_in"] in ("0 of 1", "1 of 1")
+
+
+@pytest.mark.slow
+def test_self_calibration(tmp_path):
+    args = ["--sequences", "1", "--frames", "12", "--size", "192x160", "--models", "SIMPLE_PINHOLE"]
+    report = self_calibration.main(args + ["--sinus", "", "--out", str(tmp_path / "s.json")])
+    (row,) = report["rows"]
+    assert row["model"] == "SIMPLE_PINHOLE" and row["kind"] == "rendered"
+    assert row["ok"] is False or (row["fx_true"] > 0 and abs(row["focal_error"]) < 10)
+    assert report["summary"]["SIMPLE_PINHOLE rendered"]["runs"] == 1

@@ -108,7 +108,12 @@ def test_every_output_is_written_and_consistent(data, recon):
     assert len(model.points) == len(points)
 
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64") >= 2
+    assert html.count("data:image/png;base64") >= 4  # preview, colour bar, cloud, trajectory
+    for name in ("depth/", "poses.txt", "cloud.ply", "sparse/", "reconstruction.json"):
+        assert f'<a href="{name}">' in html, name  # every output file is linked
+    assert "colour scale" in html and "cloud.ply, " in html
+    timing_rows = html.split("seconds (all frames)")[1].split("</table>")[0].split("<tr>")
+    assert "total (wall clock)" in timing_rows[-1]
     # Reconstruction does not evaluate: comparing with the sequence's poses is hybrid.evaluate's job.
     assert "trajectory_vs_gt" not in info and "ATE RMSE" not in html
     assert (

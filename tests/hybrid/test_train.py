@@ -56,8 +56,15 @@ def test_resume_continues_exactly(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
     assert _run([*common, "--out", str(full), "--set", "optim.max_steps=6"]).returncode == 0
     assert _run([*common, "--out", str(part), "--set", "optim.max_steps=3"]).returncode == 0
+    # As if the run had logged steps 4 and 5 and died before their checkpoint: the resume cuts them.
+    with open(part / "log.jsonl", "a") as f:
+        for step in (4, 5):
+            f.write(json.dumps({"stage": "student:student", "step": step, "loss": -1.0}) + "\n")
     res = _run([*common, "--out", str(part), "--resume", "--set", "optim.max_steps=6"])
     assert res.returncode == 0, res.stderr[-3000:]
+    assert "resuming" in res.stderr and "student at step 3" in res.stderr
+    rows = [json.loads(line) for line in (part / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["stage"] == "student:student"] == [1, 2, 3, 4, 5, 6]  # each once
     a, b = _losses(full, "student:student"), _losses(part, "student:student")
     assert sorted(b) == [1, 2, 3, 4, 5, 6]
     for step in (4, 5, 6):

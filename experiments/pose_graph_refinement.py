@@ -1,0 +1,105 @@
+"""Does the gtsam pose-graph refinement lower the trajectory error? ATE RMSE (Sim(3)-aligned) and RPE of the
+chained PoseNet poses against the refined ones, on held-out rendered sequences with ground truth and on the
+real sinus sequence against its SfM poses, with one student checkpoint. The default of
+``hybrid.reconstruct --refine`` is chosen from this (``hybrid.reconstruction.pipeline.REFINE_DEFAULT``).
+
+    python -m experiments.pose_graph_refinement CKPT [--sequences 4] [--frames 40] [--sinus DIR]
+        [--out experiments/results/pose_graph_refinement.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from experiments.common import add_output_argument, held_out_sequences
+from geometry.synthetic import held_out_scene
+from geometry.trajectory import absolute_trajectory_error, relative_pose_error
+from hybrid.data.readers import read_sequence
+from hybrid.data.sequence import Sequence
+from hybrid.io import write_json
+from hybrid.models import load_student
+from hybrid.reconstruction.frames import plan_frames
+from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
+
+SINUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "sinus-liu-seg13"
+
+
+def trajectories(model, seq: Sequence, size: tuple[int, int], lookups: int) -> tuple[np.ndarray, np.ndarray]:
+    """(chained, refined) world_from_camera ``N,4,4`` of ``seq`` as ``hybrid.reconstruct`` computes them."""
+    plan = plan_frames(seq, *size)
+    inference = None
+    for _, res in run_inference(model, plan, lookups, "cpu", SKIP_DELTAS, progress=False):
+        inference = res["inference"]
+    chained = np.stack(inference.poses)
+    return chained, refine_trajectory(inference.edges, chained)
+
+
+def errors(T: np.ndarray, gt: np.ndarray) -> dict:
+    rpe = relative_pose_error(T, gt, 1)
+    return {
+        "ate_rmse": absolute_trajectory_error(T, gt, "sim3")["rmse"],
+        "rpe_trans_rmse": rpe["trans_rmse"],
+        "rpe_rot_rmse_deg": rpe["rot_rmse_deg"],
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--sequences", type=int, default=4)
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--views", type=int, default=3, help="test frames V (V - 1 lookup frames)")
+    p.add_argument("--sinus", default=str(SINUS), help="the sinus SfM folder ('' to skip)")
+    add_output_argument(p, "pose_graph_refinement")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    loaded = load_student(args.checkpoint)
+    size = (loaded.cfg.data.width, loaded.cfg.data.height)
+    rows = []
+    cases = [
+        (
+            f"{held_out_scene(i)} seed {s.seed}",
+            Sequence(images=s.images, K=s.K, world_from_camera=s.world_from_camera),
+        )
+        for i, s in enumerate(held_out_sequences(size, args.frames, args.sequences))
+    ]
+    if args.sinus and Path(args.sinus).is_dir():
+        cases.append(("real sinus (SfM poses)", read_sequence(args.sinus)))
+    for name, seq in cases:
+        with torch.no_grad():
+            chained, refined = trajectories(loaded.model, seq, size, args.views - 1)
+        row = {
+            "sequence": name,
+            "frames": len(seq),
+            "chained": errors(chained, seq.world_from_camera),
+            "refined": errors(refined, seq.world_from_camera),
+        }
+        row["ate_ratio_refined_over_chained"] = row["refined"]["ate_rmse"] / row["chained"]["ate_rmse"]
+        rows.append(row)
+        print(
+            f"{name:28s} ATE RMSE chained {row['chained']['ate_rmse']:.4g}  refined {row['refined']['ate_rmse']:.4g}"
+            f"  (x{row['ate_ratio_refined_over_chained']:.2f})"
+        )
+    ratios = [r["ate_ratio_refined_over_chained"] for r in rows]
+    report = {
+        "checkpoint": str(args.checkpoint),
+        "views": args.views,
+        "skip_deltas": list(SKIP_DELTAS),
+        "rows": rows,
+        "refinement_lowers_ate_in": f"{sum(r < 1 for r in ratios)} of {len(ratios)}",
+        "median_ratio": float(np.median(ratios)),
+    }
+    print(
+        f"refinement lowers the ATE in {report['refinement_lowers_ate_in']} (median ratio {report['median_ratio']:.2f})"
+    )
+    write_json(args.out, report)
+    print(f"wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
