@@ -2,14 +2,14 @@
 depth (and, with ``--teacher``, the single-frame teacher).
 
 Held-out sequences (``geometry.synthetic.HELD_OUT_SEEDS``, lumen and surface alternating; training uses seeds
-``cfg.seed + i``) are rendered at the checkpoint's input size. Depth is predicted in streaming mode with
-``--lookup-frames`` cached previous frames (default 2: V = 3 test frames in the paper's convention, which
-counts the target); metrics follow the protocol of ``hybrid.evaluation`` (per-frame median scaling,
-1e-3 < gt < 150 mm, clamp, 95% CIs over frames).
+``cfg.seed + i``) are rendered at the checkpoint's input size. Depth is predicted in streaming mode with V
+test frames (the paper's convention: the target and V - 1 cached earlier frames; default 3) and scored only
+on the frames that have all V - 1 earlier frames; metrics follow the protocol of ``hybrid.evaluation``
+(per-frame median scaling, 1e-3 < gt < 150 mm, clamp, 95% CIs over frames).
 The constant-depth baseline predicts one value everywhere (after median scaling: the frame's median depth).
 
     python -m experiments.accuracy_synthetic CKPT [--teacher TEACHER_CKPT] [--sequences 4] [--frames 20]
-        [--lookup-frames 2] [--seed-start N] [--out experiments/results/accuracy_synthetic.json]
+        [--views 3] [--seed-start N] [--out experiments/results/accuracy_synthetic.json]
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--teacher", help="also score this single-frame teacher checkpoint (teacher.pt)")
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--frames", type=int, default=20)
-    p.add_argument("--lookup-frames", type=int, default=2, help="cached previous frames per target (V - 1)")
+    p.add_argument("--views", type=int, default=3, help="test frames V per target, itself included (V >= 1)")
     p.add_argument(
         "--seed-start",
         type=int,
@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> dict:
     )
     add_output_argument(p, "accuracy_synthetic")
     args = p.parse_args(argv)
+    if args.views < 1 or args.views > args.frames:
+        p.error(f"--views must be in 1..--frames ({args.frames}), got {args.views}")
     if args.seed_start is None and args.sequences > len(HELD_OUT_SEEDS):
         p.error(f"there are {len(HELD_OUT_SEEDS)} held-out seeds; for more sequences pass --seed-start")
     seeds = (
@@ -70,16 +72,17 @@ def main(argv: list[str] | None = None) -> dict:
     for i, seed in enumerate(tqdm(seeds, desc="held-out sequences")):
         scene = held_out_scene(i)
         seq = render_sequence(scene=scene, frames=args.frames, size=size, seed=seed)
-        gts += list(seq.depths)
-        scenes += [scene] * len(seq.depths)
+        first = args.views - 1  # scored: the frames that have all V - 1 earlier frames
+        gts += list(seq.depths[first:])
+        scenes += [scene] * (len(seq.depths) - first)
         with torch.no_grad():
-            preds["trained"] += predict(loaded.model, seq, args.lookup_frames)
-            preds["untrained"] += predict(untrained, seq, args.lookup_frames)
+            preds["trained"] += predict(loaded.model, seq, args.views - 1)[first:]
+            preds["untrained"] += predict(untrained, seq, args.views - 1)[first:]
             if teacher is not None:
                 preds["teacher (single frame)"] += list(
-                    teacher.predict_depth(frames_tensor(seq.images))[:, 0].numpy()
+                    teacher.predict_depth(frames_tensor(seq.images[first:]))[:, 0].numpy()
                 )
-        preds["constant"] += [np.ones_like(d) for d in seq.depths]
+        preds["constant"] += [np.ones_like(d) for d in seq.depths[first:]]
     results = {name: evaluate_depth(gts, p, max_depth=150.0) for name, p in preds.items()}
     print(format_table(results, DEPTH_METRIC_KEYS[:7]))
     by_scene = {}
@@ -96,8 +99,8 @@ def main(argv: list[str] | None = None) -> dict:
         "checkpoint": str(args.checkpoint),
         "teacher": args.teacher,
         "step": loaded.step,
-        "lookup_frames": args.lookup_frames,
-        "test_frames_V": args.lookup_frames + 1,
+        "views": args.views,
+        "scored_from_frame": args.views - 1,
         "sequences": args.sequences,
         "frames": args.frames,
         "seeds": seeds,

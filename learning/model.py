@@ -154,10 +154,9 @@ class MultiFrameDepthModel(nn.Module):
         src_from_tgt = torch.stack([poses[int(offsets[i])] for i in lookup], 1).detach()
         static = batch["static"].bool()
         if static.any():
-            # ManyDepth's static-camera augmentation: the lookup frames become the target, pose identity.
-            eye = torch.eye(4, dtype=src_from_tgt.dtype, device=src_from_tgt.device).expand_as(src_from_tgt)
+            # ManyDepth's static-camera augmentation: the lookup frames become the target, the predicted pose
+            # stays, so the cost volume misleads and the network must learn when not to trust it.
             sources = torch.where(static.view(B, 1, 1, 1, 1), images_aug[:, :1].expand_as(sources), sources)
-            src_from_tgt = torch.where(static.view(B, 1, 1, 1), eye, src_from_tgt)
         return sources, src_from_tgt, batch["lookup_valid"].bool(), batch["zero_cv"].bool()
 
     @staticmethod
@@ -224,8 +223,16 @@ class MultiFrameDepthModel(nn.Module):
             # learnable one projects the centre with every support pixel's depth (paper Eq. 6-8).
             projection = "centre" if mode == "learnable" else "support"
             kp = (batch["keypoints_xy"], batch["keypoints_valid"], support)
-            _, per_kp = patch_photometric_loss(
-                target, sources, depth, src_from_tgt, K, *kp, image_mask=mask, projection=projection
+            _, per_kp, counted = patch_photometric_loss(
+                target,
+                sources,
+                depth,
+                src_from_tgt,
+                K,
+                *kp,
+                image_mask=mask,
+                projection=projection,
+                return_counted=True,
             )
             if identity_kp is None:
                 # Monodepth2's auto-mask, per keypoint: keypoints that the unwarped sources (identity pose)
@@ -237,7 +244,8 @@ class MultiFrameDepthModel(nn.Module):
                     _, identity_kp = patch_photometric_loss(
                         target, sources, depth, eye, K, *kp, image_mask=mask, projection=projection
                     )
-            keep = (batch["keypoints_valid"] & (per_kp < identity_kp)).to(per_kp.dtype)
+            # keypoints that no source sees count nowhere (not as zero errors)
+            keep = (counted & (per_kp < identity_kp)).to(per_kp.dtype)
             losses.append((per_kp * keep).sum() / keep.sum().clamp(min=1.0))
         return torch.stack(losses).mean()
 
@@ -269,9 +277,10 @@ class MultiFrameDepthModel(nn.Module):
             terms["patch"] = self.photometric_term(batch, outputs, poses, photometric_poses)
         if weights.smoothness > 0:
             target = batch["images"][:, 0]
+            scales = self.depth_net.scales  # averaged over the scales, as the photometric term (Monodepth2)
             terms["smoothness"] = sum(
-                smoothness_loss(outputs[("disp", s)], target) / (2**s) for s in self.depth_net.scales
-            )
+                smoothness_loss(outputs[("disp", s)], target) / (2**s) for s in scales
+            ) / len(scales)
         if weights.scale_band > 0:
             terms["scale_band"] = scale_band_loss(outputs["depth"], self.settings.scale_band_mm, mask)
         if weights.pose_prior > 0:
@@ -286,8 +295,8 @@ class MultiFrameDepthModel(nn.Module):
                 raise ValueError(
                     "cross-teaching is on but no teacher was given (train the teacher stage first)"
                 )
-            with torch.no_grad():
-                teacher_depth = teacher.predict_depth(target_aug)
+            with torch.no_grad():  # the frames the teacher was trained on: not colour-jittered
+                teacher_depth = teacher.predict_depth(batch["images"][:, 0])
             terms["cross_teaching"] = cross_teaching_loss(outputs["depth"], teacher_depth, mask)
         if weights.self_teaching > 0:
             target_sim, sources_sim, unoccluded = self.appearance(target_aug, sources)

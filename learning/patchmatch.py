@@ -184,7 +184,8 @@ def patch_photometric_loss(
     alpha: float = 0.85,
     image_mask: torch.Tensor | None = None,
     projection: str = "centre",
-) -> tuple[torch.Tensor, torch.Tensor]:
+    return_counted: bool = False,
+):
     """Learnable patch-based photometric loss (paper Eq. 6-8), minimum over the sources per keypoint.
 
     Args:
@@ -198,7 +199,8 @@ def patch_photometric_loss(
     its 9 support pixels lie inside the mask, and at least one source counts. Support pixels beyond the
     image edge read the border (grid_sample "border").
     Returns: (loss: mean of the per-keypoint minima over the keypoints that count, 0 when none count;
-    per_keypoint ``B,N``, 0 where a keypoint does not count).
+    per_keypoint ``B,N``, 0 where a keypoint does not count) and, with ``return_counted``, which keypoints
+    count ``B,N`` (a caller that masks the keypoints further must leave the others out too).
     """
     if target.ndim != 4 or target.shape[1] != 3:
         raise ValueError(f"target must be B,3,H,W, got {tuple(target.shape)}")
@@ -290,7 +292,7 @@ def patch_photometric_loss(
     per_keypoint = torch.where(counted, per_keypoint, torch.zeros_like(per_keypoint))
     # No host sync here (no branching on the count): 0 / 1 when nothing counts, still on the graph.
     loss = per_keypoint.sum() / counted.sum().clamp(min=1).to(dtype)
-    return loss, per_keypoint
+    return (loss, per_keypoint, counted) if return_counted else (loss, per_keypoint)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -160,6 +160,7 @@ class TripletDataset(Dataset):
             valid.append(ok)
         images = torch.stack(frames)
         images_aug = color_jitter(images, rng) if self.color_aug else images
+        draw = rng.random()
         mask = torch.ones(1, self.height, self.width)
         if seq.mask is not None:
             mask = torch.from_numpy(seq.mask.astype(np.float32))[None]
@@ -170,16 +171,15 @@ class TripletDataset(Dataset):
             "loss_sources": torch.tensor([1, 2]),
             "lookup": torch.tensor([1] + list(range(3, 3 + self.num_lookup - 1))),
             "lookup_valid": torch.tensor([valid[1]] + valid[3:]),
-            "static": torch.tensor(bool(rng.random() < self.static_prob)),
-            "zero_cv": torch.tensor(False),
+            # ManyDepth: one draw decides, static camera below static_prob, zeroed cost volume in the next
+            # zero_cv_prob (so each has its own probability; they never meet).
+            "static": torch.tensor(bool(draw < self.static_prob)),
+            "zero_cv": torch.tensor(bool(self.static_prob <= draw < self.static_prob + self.zero_cv_prob)),
             "K": torch.from_numpy(seq.K.astype(np.float32)),
             "mask": mask,
             "index": torch.tensor(i),
             "frame_step": torch.tensor(step),
         }
-        # ManyDepth draws the zero-cost-volume augmentation only for non-static samples.
-        if not sample["static"]:
-            sample["zero_cv"] = torch.tensor(bool(rng.random() < self.zero_cv_prob))
         if self.pose_prior:
             priors = [
                 self._prior(s, t, t + self.offsets[f] * step, images[0], images[f], sample) for f in (1, 2)

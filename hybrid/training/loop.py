@@ -28,7 +28,7 @@ from hybrid.data.samples import TripletDataset
 from hybrid.errors import TrainingError
 from hybrid.io import append_json_line
 
-__all__ = ["Dist", "Loop", "init_distributed", "total_steps", "weights_digest"]
+__all__ = ["Dist", "Loop", "init_distributed", "lr_factor", "total_steps", "weights_digest"]
 
 logger = logging.getLogger(__name__)
 
@@ -64,6 +64,13 @@ def weights_digest(module: nn.Module) -> torch.Tensor:
     flat = torch.cat([p.detach().double().flatten() for p in module.parameters()])
     w = torch.arange(1, flat.numel() + 1, dtype=torch.float64, device=flat.device) / flat.numel()
     return torch.stack([flat.sum(), (flat * w).sum()])
+
+
+def lr_factor(step_in_stage: int, steps_per_epoch: int, cfg: TrainConfig) -> float:
+    """The step schedule's factor on a stage's learning rate: x ``optim.lr_gamma`` every ``optim.lr_step_epochs``
+    epochs, counted from the start of the stage (AF-SfMLearner restarts the schedule for each of its stages)."""
+    epoch = step_in_stage // max(1, steps_per_epoch)
+    return cfg.optim.lr_gamma ** (epoch // max(1, cfg.optim.lr_step_epochs))
 
 
 class Loop:
@@ -145,10 +152,7 @@ class Loop:
         optim = torch.optim.Adam(params, lr=lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
         spe = self.steps_per_epoch(batch_size)
 
-        def lr_factor(k: int) -> float:  # k counts this stage's steps; the schedule follows global epochs
-            return cfg.optim.lr_gamma ** (((k + first_step) // spe) // max(1, cfg.optim.lr_step_epochs))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(optim, lr_factor)
+        sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda k: lr_factor(k, spe, cfg))
         start = first_step
         if resume_ckpt is not None:
             torch.set_rng_state(resume_ckpt["rng"]["torch"])

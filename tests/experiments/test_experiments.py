@@ -56,12 +56,13 @@ def _written(path) -> dict:
 def test_accuracy_synthetic(checkpoints, tmp_path):
     student, teacher = checkpoints
     out = tmp_path / "acc.json"
-    args = [str(student), "--teacher", str(teacher), "--sequences", "2", "--frames", "3", "--out", str(out)]
-    report = accuracy_synthetic.main(args + ["--threads", "1"])
+    args = [str(student), "--teacher", str(teacher), "--sequences", "2", "--frames", "4", "--out", str(out)]
+    report = accuracy_synthetic.main(args + ["--views", "3", "--threads", "1"])
     assert _written(out)["seeds"] == [1000, 1001] and set(report["by_scene"]) == {"lumen", "surface"}
     rows = report["results"]
     assert set(rows) == {"trained", "untrained", "constant", "teacher (single frame)"}
-    assert all(rows[k]["n_frames"] == 6 and 0 <= rows[k]["abs_rel"]["mean"] < 1 for k in rows)
+    # V = 3: only frames 2 and 3 of each sequence have two earlier frames, so 4 frames are scored
+    assert all(rows[k]["n_frames"] == 4 and 0 <= rows[k]["abs_rel"]["mean"] < 1 for k in rows)
     # this "trained" student is the untrained one's twin (same seed): the two rows agree
     assert rows["trained"]["abs_rel"]["mean"] == pytest.approx(rows["untrained"]["abs_rel"]["mean"], rel=1e-5)
 

@@ -2,7 +2,8 @@
 run must show is checked on the same run (one training per run keeps the suite short).
 
 - ``smoke``: the preset as it is. Besides the pin: the run folder's files, and trained weights beat the
-  untrained initialisation on the photometric term of a fixed batch.
+  untrained initialisation on the patch photometric error of a fixed batch (ten steps at lr 1e-3 are few:
+  the margin is small, about 14%).
 - ``smoke_with_cpu_departures``: the smoke preset with the ``cpu`` preset's departures from the paper
   (classical two-view poses in teacher and student, fitted length, pose prior, wider frame steps, PoseNet
   from the teacher, cross-teaching 0.5): the end-to-end test of those options. Besides the pin: the
@@ -30,6 +31,7 @@ from hybrid.config import make_config
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
 from hybrid.models import build_student
+from learning.patchmatch import patch_photometric_loss
 
 REPO = Path(__file__).resolve().parents[2]
 PINNED = Path(__file__).with_name("data") / "pinned_losses.json"
@@ -95,11 +97,21 @@ def _check_pinned(name: str, run_dir: Path) -> None:
             assert got[key][term] == pytest.approx(value, rel=2e-4, abs=1e-6), (key, term, got[key], terms)
 
 
-def _photometric(model, batch) -> torch.Tensor:
+def _patch_error(model, batch) -> torch.Tensor:
+    """The patch photometric error of the model's depth and poses over every keypoint that a source sees, with
+    no auto-mask (which an infinitely far depth could satisfy by dropping every keypoint)."""
     poses = model.predict_poses(batch["images"], batch["offsets"])
     sources, src_from_tgt, valid, zero = model.cost_volume_inputs(batch, batch["images"], poses)
     outputs = model(batch["images"][:, 0], sources, src_from_tgt, batch["K"], valid, zero)
-    return model.photometric_term(batch, outputs, poses)
+    support = model.patchmatch(outputs["penultimate"], batch["keypoints_xy"])
+    loss_sources = batch["images"][:, batch["loss_sources"][0]]
+    kp = (batch["keypoints_xy"], batch["keypoints_valid"], support)
+    pose = model.loss_source_poses(batch, poses)
+    loss, _, counted = patch_photometric_loss(
+        batch["images"][:, 0], loss_sources, outputs["depth"], pose, batch["K"], *kp, return_counted=True
+    )
+    assert counted.float().mean() > 0.5, "the depth or the poses left most keypoints out of view"
+    return loss
 
 
 def _check_learns(run_dir: Path) -> None:
@@ -129,8 +141,8 @@ def _check_learns(run_dir: Path) -> None:
     untrained, trained = build_student(cfg).eval(), build_student(cfg).eval()
     trained.load_state_dict(ckpt["model"])
     with torch.no_grad():
-        before, after = _photometric(untrained, batch), _photometric(trained, batch)
-    assert after < 0.9 * before, (float(before), float(after))
+        before, after = _patch_error(untrained, batch), _patch_error(trained, batch)
+    assert after < 0.95 * before, (float(before), float(after))
 
 
 def _check_pose_net_starts_from_the_teacher(run_dir: Path) -> None:

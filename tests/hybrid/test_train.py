@@ -243,3 +243,68 @@ def test_dataset_pose_prior_is_the_two_view_pose_of_each_loss_source():
         np.testing.assert_allclose(sample["pose_prior_points"][f - 1, 1, :n].numpy(), est.points_b)
         assert (s, t, j) in ds._prior_cache
     assert "pose_prior" not in TripletDataset(seq, 64, 64, num_keypoints=0)[3]
+
+
+class _Constant(torch.utils.data.Dataset):
+    """Four samples of one number: enough for the loop to step, log and schedule."""
+
+    def __len__(self):
+        return 4
+
+    def __getitem__(self, i):
+        return {"x": torch.tensor([1.0])}
+
+    def set_epoch(self, epoch):
+        pass
+
+
+class _Quadratic(torch.nn.Module):
+    def __init__(self, w: torch.nn.Parameter):
+        super().__init__()
+        self.w, self.log = w, {}
+
+    def forward(self, batch):
+        return (self.w * batch["x"]).square().sum()
+
+
+def test_each_teacher_stage_of_the_paper_preset_starts_at_its_learning_rate(tmp_path):
+    """AF-SfMLearner restarts the step schedule for each stage: the depth stage starts at teacher.lr (1e-4)
+    and drops x0.1 after optim.lr_step_epochs of its own epochs, not of the flow stage's."""
+    from hybrid.training.loop import Dist, Loop, total_steps
+
+    cfg = make_config("paper")
+    cfg.log_every, cfg.checkpoint_every = 1, 10**6
+    loop = Loop(tmp_path, cfg, Dist(), torch.device("cpu"), _Constant())
+    w = torch.nn.Parameter(torch.ones(1))
+    spe = loop.steps_per_epoch(2)
+    flow = total_steps(cfg.teacher.flow_epochs, 0, spe)
+    depth = total_steps(cfg.teacher.depth_epochs, 0, spe)
+    for stage, first, stop in (("flow", 0, flow), ("depth", flow, flow + depth)):
+        loop.run(
+            "teacher", _Quadratic(w), [w], stop, 2, cfg.teacher.lr, lambda: {"model": {}}, None, first, stage
+        )
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    lr = {(r["stage"], r["step"]): r["lr"] for r in rows}  # the rate of the step after the logged one
+    assert lr[("teacher:flow", 1)] == pytest.approx(1e-4)
+    assert lr[("teacher:depth", flow + 1)] == pytest.approx(1e-4)  # it was 1e-5
+    step_epochs = cfg.optim.lr_step_epochs
+    assert lr[("teacher:depth", flow + step_epochs * spe - 1)] == pytest.approx(1e-4)
+    assert lr[("teacher:depth", flow + step_epochs * spe)] == pytest.approx(1e-5)
+
+
+def test_static_camera_and_zeroed_cost_volume_each_take_a_quarter_of_the_samples():
+    seq = _numbered_sequence()
+    ds = TripletDataset([seq], 64, 64, num_keypoints=0, color_aug=False)
+    static = zero = both = n = 0
+    for epoch in range(100):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            s = ds[i]
+            static, zero, both = (
+                static + bool(s["static"]),
+                zero + bool(s["zero_cv"]),
+                both + bool(s["static"] & s["zero_cv"]),
+            )
+            n += 1
+    assert n == 1000 and both == 0
+    assert abs(static / n - 0.25) < 0.035 and abs(zero / n - 0.25) < 0.035, (static / n, zero / n)  # was 0.19

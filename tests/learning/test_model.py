@@ -7,6 +7,7 @@ from geometry.keypoints import select_keypoints
 from learning.inference import StreamingDepth, predict_batch
 from learning.losses import LossWeights
 from learning.model import ModelSettings, MultiFrameDepthModel
+from learning.patchmatch import patch_photometric_loss
 
 
 class _Teacher(torch.nn.Module):
@@ -192,3 +193,73 @@ def test_predict_batch_any_number_of_sources(V):
     assert out["times"]["cost_volume"] > 0
     single = predict_batch(model, torch.rand(1, 3, 64, 96), None, K)
     assert single["src_from_tgt"] is None and single["times"]["cost_volume"] == 0
+
+
+# ---------------------------------------------------------------------------------- defects of issue 12
+def test_the_teacher_sees_the_frames_it_was_trained_on_not_the_colour_jittered_ones():
+    seen = []
+
+    class Recording(_Teacher):
+        def predict_depth(self, x):
+            seen.append(x.clone())
+            return super().predict_depth(x)
+
+    batch = _batch()
+    batch["images_aug"] = (batch["images"] * 0.7 + 0.1).clamp(0, 1)  # a colour jitter
+    MultiFrameDepthModel(ModelSettings(num_bins=8)).train().training_losses(batch, teacher=Recording())
+    assert len(seen) == 1 and torch.equal(seen[0], batch["images"][:, 0])
+
+
+def test_smoothness_is_averaged_over_the_scales_like_the_photometric_term():
+    from learning.losses import smoothness_loss
+
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).eval()
+    batch = _batch()
+    weights = LossWeights(cross_teaching=0, self_teaching=0)
+    _, log, outputs = model.training_losses(batch, weights=weights, update_range=False)
+    scales = model.depth_net.scales
+    with torch.no_grad():
+        per_scale = [
+            float(smoothness_loss(outputs[("disp", s)], batch["images"][:, 0])) / 2**s for s in scales
+        ]
+    assert log["smoothness"] == pytest.approx(sum(per_scale) / len(scales), rel=1e-5)
+
+
+def test_the_static_camera_augmentation_keeps_the_predicted_pose():
+    """ManyDepth: the lookup frames become the target, but the pose stays the predicted one."""
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).eval()
+    batch = _batch(static=(True, False))
+    with torch.no_grad():
+        poses = model.predict_poses(batch["images_aug"], batch["offsets"])
+        sources, src_from_tgt, _, _ = model.cost_volume_inputs(batch, batch["images_aug"], poses)
+    assert torch.equal(sources[0, 0], batch["images_aug"][0, 0])  # static: the target itself
+    assert torch.equal(sources[1, 0], batch["images_aug"][1, 1])
+    torch.testing.assert_close(src_from_tgt[:, 0], poses[-1])  # the predicted pose, static or not
+    assert not torch.allclose(src_from_tgt[0, 0], torch.eye(4))
+
+
+def test_the_patch_mean_leaves_out_keypoints_that_no_source_sees():
+    torch.manual_seed(3)
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).eval()
+    B, H, W = 1, 64, 96
+    batch = _batch(B=B, H=H, W=W, static=(False,))
+    batch["images"] = torch.rand(B, 3, 3, H, W)
+    xs = torch.cat([torch.linspace(8, 24, 16), torch.linspace(60, 88, 16)])  # left, right
+    batch["keypoints_xy"] = torch.stack([xs, torch.full_like(xs, 32.0)], -1)[None]
+    batch["keypoints_valid"] = torch.ones(B, 32, dtype=torch.bool)
+    depth = torch.full((B, 1, H, W), 50.0)
+    outputs = {("depth", s): depth for s in model.depth_net.scales}
+    outputs["penultimate"] = torch.zeros(B, 16, H, W)
+    # Both sources see the scene 24 mm to the left (29 px at 50 mm): the left keypoints leave their view.
+    pose = torch.eye(4).repeat(B, 2, 1, 1)
+    pose[..., 0, 3] = -24.0
+    got = model.photometric_term(batch, outputs, {}, src_from_tgt=pose)
+    support = model.patchmatch(outputs["penultimate"], batch["keypoints_xy"])
+    args = (batch["images"][:, 0], batch["images"][:, 1:3], depth)
+    kp = (batch["K"], batch["keypoints_xy"], batch["keypoints_valid"], support)
+    _, per, counted = patch_photometric_loss(*args, pose, *kp, image_mask=batch["mask"], return_counted=True)
+    _, ident = patch_photometric_loss(*args, torch.eye(4).expand_as(pose), *kp, image_mask=batch["mask"])
+    assert not counted[0, :16].any() and counted[0, 16:].all()
+    keep = counted & (per < ident)
+    assert keep.any()
+    assert float(got) == pytest.approx(float(per[keep].mean()), rel=1e-5)
