@@ -28,6 +28,7 @@ __all__ = [
     "backproject",
     "project",
     "transform_points",
+    "sweep_span",
     "axis_angle_to_matrix",
     "matrix_to_axis_angle",
     "pose_from_axis_angle",
@@ -134,6 +135,37 @@ def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply ``B,4,4`` transforms to points ``B,3,N``."""
     check_poses(T)
     return T[:, :3, :3] @ points + T[:, :3, 3:]
+
+
+def sweep_span(
+    K: torch.Tensor,
+    src_from_tgt: torch.Tensor,
+    d_near: float,
+    d_far: float,
+    hw: tuple[int, int],
+    grid_step: int = 1,
+) -> torch.Tensor:
+    """How far (px) a target pixel's match in each source moves between depths ``d_near`` and ``d_far``:
+    the median over the pixels of an ``hw`` image (every ``grid_step``-th row and column) for each of the
+    ``N,4,4`` poses ``src_from_tgt``, with K ``3,3`` -> ``N``. A plane sweep whose planes all land within a
+    pixel of each other cannot tell them apart; only the translation contributes."""
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be 3,3, got {tuple(K.shape)}")
+    T = src_from_tgt.double().reshape(-1, 4, 4)
+    h, w = hw
+    ys, xs = torch.meshgrid(
+        torch.arange(0, h, grid_step, dtype=torch.float64),
+        torch.arange(0, w, grid_step, dtype=torch.float64),
+        indexing="ij",
+    )
+    pix = torch.stack([xs.ravel(), ys.ravel(), torch.ones(xs.numel(), dtype=torch.float64)])
+    Kd = K.double().to(T.device)
+    rays = torch.linalg.solve(Kd, pix.to(T.device))  # 3,P
+    ends = []
+    for d in (d_near, d_far):
+        cam = Kd @ (T[:, :3, :3] @ (rays * float(d)) + T[:, :3, 3:])  # N,3,P
+        ends.append(cam[:, :2] / cam[:, 2:].clamp(min=1e-6))
+    return (ends[0] - ends[1]).norm(dim=1).median(dim=1).values
 
 
 # ----------------------------------------------------------------------------------------------------------

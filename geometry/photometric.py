@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["ssim", "photometric_error", "edge_aware_smoothness", "SSIM"]
+__all__ = ["ssim", "photometric_error", "edge_aware_smoothness", "gradient_features", "SSIM"]
 
 C1 = 0.01**2
 C2 = 0.03**2
@@ -66,3 +66,24 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tens
     grad_img_x = (image[:, :, :, :-1] - image[:, :, :, 1:]).abs().mean(1, keepdim=True)
     grad_img_y = (image[:, :, :-1, :] - image[:, :, 1:, :]).abs().mean(1, keepdim=True)
     return (grad_disp_x * torch.exp(-grad_img_x)).mean() + (grad_disp_y * torch.exp(-grad_img_y)).mean()
+
+
+def gradient_features(images: torch.Tensor, stride: int = 1, eps: float = 0.02) -> torch.Tensor:
+    """Light-insensitive matching features: the x and y gradients of the log intensity, each pixel's pair
+    divided by the local contrast (5x5 mean of |gx| + |gy|, plus ``eps``), sampled every ``stride`` pixels.
+
+    ``images`` ``B,3,H,W`` in [0, 1] -> ``B,2,H/stride,W/stride``. The log removes a gain (the co-located
+    light's inverse-square fall-off, exposure flicker), the gradient an offset; the normalisation makes
+    low- and high-contrast texture weigh alike. Feature pixel j lies at input pixel ``stride * j`` (a
+    centred window), as in the ResNet's strided feature maps, so the intrinsics divide plainly by ``stride``.
+    """
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be B,3,H,W, got {tuple(images.shape)}")
+    gray = images.mean(1, keepdim=True).clamp(min=1e-3).log()
+    gx = F.pad(gray[..., :, 2:] - gray[..., :, :-2], (1, 1, 0, 0), mode="replicate") / 2
+    gy = F.pad(gray[..., 2:, :] - gray[..., :-2, :], (0, 0, 1, 1), mode="replicate") / 2
+    g = torch.cat([gx, gy], 1)
+    if stride > 1:
+        g = F.avg_pool2d(g, stride + 1, stride, stride // 2, count_include_pad=False)
+    contrast = F.avg_pool2d(g.abs().sum(1, keepdim=True), 5, 1, 2, count_include_pad=False)
+    return g / (contrast + eps)

@@ -64,3 +64,13 @@ def size_argument(multiple: int = 1, lo: int = 1, hi: int = 1 << 16) -> Callable
         return w, h
 
     return parse
+
+
+def lookup_argument(text: str) -> int | str:
+    """argparse type of ``--lookup``: a frame step ``K >= 1`` or ``parallax``."""
+    from learning.inference import parse_lookup
+
+    try:
+        return parse_lookup(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None

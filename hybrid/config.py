@@ -17,6 +17,7 @@ from typing import Any
 
 from hybrid.errors import ConfigError
 from learning import defaults
+from learning.depth_net import COST_NORMALISATIONS, MATCHING_FEATURES
 from learning.losses import TERM_NAMES, LossWeights
 from learning.model import PATCH_MODES
 from learning.teacher import POSE_SOURCES, TeacherLossWeights
@@ -53,6 +54,9 @@ class ModelConfig:
     range_momentum: float = defaults.RANGE_MOMENTUM  # EMA of the learned range
     pretrained_path: str = ""  # local torchvision ResNet-18 .pth ("" = random init; the paper used ImageNet)
     cost_volume: bool = True  # paper Table 3 "CV"
+    matching: str = defaults.MATCHING  # the cost volume's features: "learned" (ManyDepth) or "gradients"
+    cost_aggregation: int = defaults.COST_AGGREGATION  # odd window averaging the cost volume (1 = none)
+    cost_normalisation: str = defaults.COST_NORMALISATION  # "none" (ManyDepth) or "standardise" (per pixel)
     patch: str = "learnable"  # photometric term: "learnable" (LPM), "fixed" (PM, 3x3 stride 2), "pixel"
     num_keypoints: int = 1024  # DSO keypoints per image for the patch loss
     patch_stride: int = defaults.PATCH_STRIDE  # fixed 3x3 pattern stride
@@ -330,6 +334,14 @@ def make_config(
 def _validate(cfg: TrainConfig, source: str) -> None:
     if cfg.model.bin_spacing not in ("linear", "inverse"):
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
+    if cfg.model.matching not in MATCHING_FEATURES:
+        raise ConfigError(f"{source}: model.matching must be one of {', '.join(MATCHING_FEATURES)}")
+    if cfg.model.cost_normalisation not in COST_NORMALISATIONS:
+        raise ConfigError(
+            f"{source}: model.cost_normalisation must be one of {', '.join(COST_NORMALISATIONS)}"
+        )
+    if cfg.model.cost_aggregation < 1 or cfg.model.cost_aggregation % 2 == 0:
+        raise ConfigError(f"{source}: model.cost_aggregation must be an odd window >= 1")
     if cfg.model.patch not in PATCH_MODES:
         raise ConfigError(f"{source}: model.patch must be one of {', '.join(PATCH_MODES)}")
     if cfg.model.pose_init not in ("random", "teacher"):

@@ -1,7 +1,7 @@
 """``python -m hybrid.evaluate RECONSTRUCTION_DIR --gt SEQUENCE``: a reconstruction against ground truth.
 
     python -m hybrid.evaluate RECONSTRUCTION_DIR --gt SEQUENCE [--max-depth MM] [--min-depth MM] [--colmap]
-        [--views 1,2,3,4,5,10,20,30] [--device {cpu,cuda,mps}] [--colmap-max-size PX]
+        [--views 1,2,3,4,5,10,20,30] [--teacher CKPT] [--device {cpu,cuda,mps}] [--colmap-max-size PX]
 
 What it measures (the protocol) is written once in ``hybrid.evaluation``; what it writes in
 ``hybrid.evaluation.pipeline``. COLMAP failing gives exit status 2 (the network's metrics are written).
@@ -33,6 +33,7 @@ def _parse_sweep(text: str) -> tuple[int, ...]:
 EXAMPLES = """examples:
   python -m hybrid.evaluate seq_reconstruction --gt seq
   python -m hybrid.evaluate seq_reconstruction --gt seq --views 1,2,3 --max-depth 180
+  python -m hybrid.evaluate seq_reconstruction --gt seq --teacher runs/cpu/checkpoints/teacher.pt
   python -m hybrid.evaluate sinus_reconstruction --gt ../shared/data/sinus-liu-seg13 --colmap
 """
 
@@ -66,6 +67,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="numbers of test frames V for the sweep, each the target and V - 1 earlier frames "
         "(default 1,2,3,4,5,10,20,30; '' for none)",
     )
+    p.add_argument(
+        "--teacher",
+        type=Path,
+        metavar="CKPT",
+        help="a teacher checkpoint (RUN/checkpoints/teacher.pt): its single-frame scores on each sweep row's "
+        "frames go beside the row",
+    )
     p.add_argument("--device", choices=["cpu", "cuda", "mps"], help="for the sweep's inference")
     p.add_argument(
         "--colmap-max-size",
@@ -94,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         colmap=args.colmap,
         sweep=args.views,
         device=args.device,
+        teacher=args.teacher,
         colmap_max_size=args.colmap_max_size,
         colmap_min_tri_angle=args.colmap_min_tri_angle,
         progress=not args.quiet,

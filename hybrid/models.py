@@ -1,9 +1,9 @@
 """The student and the teacher as a run config describes them: build, load, and pick the device.
 
-``load_student`` is what every command that runs a trained model uses: a checkpoint given by the user,
-else the default weights shipped as package data (``hybrid/weights/default.pt``, when present), else a
-freshly initialised model with a loud warning (``source == "untrained"``), seeded so that it can be
-rebuilt exactly (:func:`student_from_record`).
+``load_model`` is what every command that runs a trained model uses: a checkpoint given by the user (a
+student's, or a teacher's as a single-frame model), else the default weights shipped as package data
+(``hybrid/weights/default.pt``, when present), else a freshly initialised model with a loud warning
+(``source == "untrained"``), seeded so that it can be rebuilt exactly (:func:`model_from_record`).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import torch
 from hybrid.checkpoint import load_checkpoint, load_state_strict
 from hybrid.config import TEACHER_WEIGHTS, TrainConfig, config_from_dict, config_to_dict, make_config
 from hybrid.errors import CheckpointError, ConfigError, DeviceError
+from learning.inference import SingleFrameModel
 from learning.losses import TERM_NAMES, LossWeights
 from learning.model import ModelSettings, MultiFrameDepthModel
 from learning.teacher import AFTeacher, TeacherLossWeights
@@ -32,10 +33,11 @@ __all__ = [
     "build_student",
     "build_teacher",
     "default_weights_path",
+    "load_model",
     "load_student",
     "load_teacher",
+    "model_from_record",
     "pick_device",
-    "student_from_record",
 ]
 
 logger = logging.getLogger(__name__)
@@ -95,6 +97,9 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             cost_volume_chunk=m.cost_volume_chunk or None,
             translation_scale=m.translation_scale,
             cost_volume=m.cost_volume,
+            matching=m.matching,
+            cost_aggregation=m.cost_aggregation,
+            cost_normalisation=m.cost_normalisation,
             patch=m.patch,
             scale_band_mm=tuple(cfg.loss.scale_band_mm),
             prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,
@@ -132,30 +137,42 @@ def load_teacher(path: str | os.PathLike, cfg: TrainConfig, device: torch.device
 
 @dataclass
 class LoadedModel:
-    """A student model in eval mode and where it came from (``source``: checkpoint, default or untrained)."""
+    """A model in eval mode and where it came from (``source``: checkpoint, default or untrained).
 
-    model: MultiFrameDepthModel
+    ``kind`` "student": the multi-frame ``MultiFrameDepthModel``; "teacher": the single-frame teacher behind
+    the same interface (``learning.inference.SingleFrameModel``), which runs with V = 1 only.
+    """
+
+    model: MultiFrameDepthModel | SingleFrameModel
     cfg: TrainConfig
     source: str
     checkpoint: Path | None
     step: int | None = None
+    kind: str = "student"
 
     @property
     def untrained(self) -> bool:
         return self.source == "untrained"
 
+    @property
+    def single_frame(self) -> bool:
+        return self.kind == "teacher"
+
     def record(self) -> dict:
-        """What :func:`student_from_record` needs to rebuild this model (written into outputs)."""
-        r = self.model.depth_net.cost_volume.depth_range
-        return {
+        """What :func:`model_from_record` needs to rebuild this model (written into outputs)."""
+        rec = {
+            "kind": self.kind,
             "source": self.source,
             "checkpoint": str(self.checkpoint) if self.checkpoint else None,
             "step": self.step,
             "preset": self.cfg.preset,
             "config": config_to_dict(self.cfg),
             "seed": UNTRAINED_SEED if self.untrained else None,
-            "depth_range": [float(r.d_min), float(r.d_max)],
         }
+        if not self.single_frame:
+            r = self.model.depth_net.cost_volume.depth_range
+            rec["depth_range"] = [float(r.d_min), float(r.d_max)]
+        return rec
 
 
 def _untrained(cfg: TrainConfig, seed: int, device: torch.device) -> LoadedModel:
@@ -167,17 +184,27 @@ def _untrained(cfg: TrainConfig, seed: int, device: torch.device) -> LoadedModel
     return LoadedModel(model.to(device).eval(), cfg, "untrained", None)
 
 
-def load_student(
+def _checkpoint_config(ckpt: dict, path: Path) -> TrainConfig:
+    if "config" not in ckpt:
+        raise CheckpointError(f"{path}: checkpoint without a config entry (written by hybrid.train?)")
+    try:
+        return config_from_dict(ckpt["config"], str(path))
+    except ConfigError as e:
+        raise CheckpointError(f"{path}: its config does not fit this version: {e}") from None
+
+
+def load_model(
     checkpoint: str | os.PathLike | None,
     device: torch.device | str = "cpu",
     default_weights: str | os.PathLike | None = None,
+    kinds: tuple[str, ...] = ("student", "teacher"),
 ) -> LoadedModel:
-    """The student to run: ``checkpoint``; else the default weights (:func:`default_weights_path`, or
-    ``default_weights``) when they exist; else a freshly initialised model (preset ``cpu``, seed 0) with a
-    loud warning.
+    """The model to run: ``checkpoint`` (a student's, or a teacher's as a single-frame model); else the
+    default weights (:func:`default_weights_path`, or ``default_weights``) when they exist; else a freshly
+    initialised student (preset ``cpu``, seed 0) with a loud warning.
 
-    Raises ``CheckpointError`` for a missing or unreadable file, a teacher checkpoint, or weights of another
-    architecture.
+    Raises ``CheckpointError`` for a missing or unreadable file, a checkpoint of a kind not in ``kinds``,
+    or weights of another architecture.
     """
     device = torch.device(device)
     default = Path(default_weights) if default_weights is not None else default_weights_path()
@@ -187,28 +214,40 @@ def load_student(
         logger.warning(UNTRAINED_WARNING)
         logger.warning("!" * 100)
         return _untrained(make_config(UNTRAINED_PRESET), UNTRAINED_SEED, device)
-    ckpt = load_checkpoint(path, kind="student", map_location="cpu")
-    if "config" not in ckpt:
-        raise CheckpointError(f"{path}: student checkpoint without a config entry (written by hybrid.train?)")
+    ckpt = load_checkpoint(path, map_location="cpu")
+    kind = ckpt.get("kind")
+    if kind not in kinds:
+        raise CheckpointError(
+            f"{path}: a {kind!r} checkpoint, expected {' or '.join(repr(k) for k in kinds)}"
+            + (" (RUN/checkpoints/student.pt)" if kinds == ("student",) else "")
+        )
+    cfg = _checkpoint_config(ckpt, path)
     try:
-        cfg = config_from_dict(ckpt["config"], str(path))
-    except ConfigError as e:
-        raise CheckpointError(f"{path}: its config does not fit this version: {e}") from None
-    try:
-        model = build_student(cfg)
+        model = build_student(cfg) if kind == "student" else build_teacher(cfg)
     except (ValueError, TypeError) as e:
         raise CheckpointError(f"{path}: cannot build the model its config describes: {e}") from None
     load_state_strict(model, ckpt["model"], path)
+    if kind == "teacher":
+        model = SingleFrameModel(model.freeze())
     step = ckpt.get("step")
-    logger.info("loaded %s (step %s, preset %s)", path, step, cfg.preset)
+    logger.info("loaded %s (%s, step %s, preset %s)", path, kind, step, cfg.preset)
     return LoadedModel(
-        model.to(device).eval(), cfg, source, path.resolve(), None if step is None else int(step)
+        model.to(device).eval(), cfg, source, path.resolve(), None if step is None else int(step), kind
     )
 
 
-def student_from_record(record: dict, device: torch.device | str = "cpu") -> LoadedModel:
+def load_student(
+    checkpoint: str | os.PathLike | None,
+    device: torch.device | str = "cpu",
+    default_weights: str | os.PathLike | None = None,
+) -> LoadedModel:
+    """:func:`load_model` for a multi-frame student only (a teacher checkpoint is a CheckpointError)."""
+    return load_model(checkpoint, device, default_weights, kinds=("student",))
+
+
+def model_from_record(record: dict, device: torch.device | str = "cpu") -> LoadedModel:
     """Rebuild the model that :meth:`LoadedModel.record` described (the untrained one from its seed)."""
     if record["source"] == "untrained":
         cfg = config_from_dict(record["config"], "model record")
         return _untrained(cfg, record.get("seed", UNTRAINED_SEED), torch.device(device))
-    return load_student(record["checkpoint"], device)
+    return load_model(record["checkpoint"], device)

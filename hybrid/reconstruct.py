@@ -1,6 +1,6 @@
 """``python -m hybrid.reconstruct SEQUENCE``: depth maps, camera poses, a point cloud and a COLMAP model.
 
-    python -m hybrid.reconstruct SEQUENCE [--checkpoint CKPT] [--views V] [--frames N] [--out DIR]
+    python -m hybrid.reconstruct SEQUENCE [--checkpoint CKPT] [--views V] [--lookup K|parallax] [--frames N] [--out DIR]
         [--refine | --no-refine] [--size WxH] [--estimate-intrinsics] [--device {cpu,cuda,mps}] [--overwrite]
 
 What it writes and how: ``hybrid.reconstruction.pipeline``.
@@ -12,13 +12,21 @@ import argparse
 import sys
 from pathlib import Path
 
-from hybrid.cli import run_command, setup_logging, size_argument
-from hybrid.reconstruction.pipeline import REFINE_DEFAULT, ReconstructOptions, reconstruct
+from hybrid.cli import lookup_argument, run_command, setup_logging, size_argument
+from hybrid.reconstruction.pipeline import (
+    DEFAULT_LOOKUP,
+    DEFAULT_VIEWS,
+    REFINE_DEFAULT,
+    ReconstructOptions,
+    reconstruct,
+)
+from learning.inference import LOOKUP_BUFFER, MIN_SWEEP_PX
 
 EXAMPLES = """examples:
   python -m hybrid.reconstruct clip.mp4 --checkpoint runs/cpu/checkpoints/student.pt
   python -m hybrid.reconstruct seq/ --checkpoint student.pt --views 5 --frames 100 --out seq_rec
   python -m hybrid.reconstruct clip.mp4 --checkpoint student.pt --estimate-intrinsics --refine
+  python -m hybrid.reconstruct clip.mp4 --checkpoint runs/cpu/checkpoints/teacher.pt --out clip_teacher
 """
 
 
@@ -35,16 +43,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint",
         type=Path,
-        help="student weights (RUN/checkpoints/student.pt; default: the installed default weights, else an "
-        "untrained model with a warning)",
+        help="student weights (RUN/checkpoints/student.pt), or a teacher's (teacher.pt) to run it as a "
+        "single-frame model (default: the installed default weights, else an untrained model with a warning)",
     )
     p.add_argument(
         "--views",
         type=int,
-        default=3,
         metavar="V",
-        help="test frames per target, itself included: the cost volume matches it against the V - 1 previous "
-        "frames (the paper's V; default 3, 1 = single frame)",
+        help="test frames per target, itself included: the cost volume matches it against V - 1 earlier "
+        f"frames (the paper's V; default {DEFAULT_VIEWS} for a student, 1 = single frame; a teacher "
+        "checkpoint runs with 1 only)",
+    )
+    p.add_argument(
+        "--lookup",
+        type=lookup_argument,
+        default=DEFAULT_LOOKUP,
+        metavar="K|parallax",
+        help="which earlier frames: K = frames t-K, t-2K, ... (1 = the previous frames, as the paper); "
+        f"'parallax' = of the last {LOOKUP_BUFFER}, the newest that give the plane sweep {MIN_SWEEP_PX:g} "
+        f"feature pixels of parallax (default {DEFAULT_LOOKUP})",
     )
     p.add_argument("--frames", type=int, metavar="N", help="use only the first N frames (default: all)")
     p.add_argument(
@@ -99,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         out=args.out,
         checkpoint=args.checkpoint,
         views=args.views,
+        lookup=args.lookup,
         refine=args.refine,
         max_frames=args.frames,
         size=args.size,

@@ -12,3 +12,6 @@ RANGE_MOMENTUM = 0.99  # EMA of the learned range
 TRANSLATION_SCALE = 100.0  # PoseNet: mm per unit of its (0.01-scaled) raw translation output
 PATCH_STRIDE = 2  # the fixed 3x3 pattern's stride (P2Net)
 CORRELATION_WINDOW = 9  # self-correlation window of the offset generator
+MATCHING = "learned"  # the cost volume's features: "learned" (ManyDepth) or "gradients" (light-insensitive)
+COST_AGGREGATION = 1  # window (feature pixels) the cost volume is averaged over before the encoder; 1 = none
+COST_NORMALISATION = "none"  # "none" (ManyDepth) or "standardise" (per pixel over the planes)

@@ -26,6 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from geometry.photometric import gradient_features
 from learning import defaults
 from learning.cost_volume import CostVolume
 from learning.layers import SkipDecoder
@@ -42,6 +43,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+MATCHING_FEATURES = ("learned", "gradients")
+COST_NORMALISATIONS = ("none", "standardise")
 MATCHING_STRIDE = 4  # the matching features (and the cost volume) are at 1/4 of the input resolution
 _SIZE_MULTIPLE = 32  # five stride-2 stages; the decoder's x2 upsampling must land on the skip sizes
 
@@ -106,6 +109,12 @@ def feature_intrinsics(K: torch.Tensor, stride: int = MATCHING_STRIDE) -> torch.
     return K * scale
 
 
+def standardise_cost(cost: torch.Tensor, floor: float = 1e-3) -> torch.Tensor:
+    """Each pixel's costs ``B,D,h,w`` minus their mean over the D planes, over their standard deviation
+    (plus ``floor``); a pixel with no valid source (all zeros) stays zero."""
+    return (cost - cost.mean(1, keepdim=True)) / (cost.std(1, keepdim=True) + floor)
+
+
 class DepthNet(nn.Module):
     """ManyDepth-style multi-frame depth network (see the module docstring for the design).
 
@@ -119,6 +128,15 @@ class DepthNet(nn.Module):
             encoder has the same input shape (and the same parameters) as the full model.
         scales: decoder output scales (subset of 0..3 that includes 0).
         range_momentum: EMA momentum of the learned range (``update_depth_range``).
+        matching: the features the cost volume compares: "learned" (the ResNet's 1/4 map, ManyDepth) or
+            "gradients" (``geometry.photometric.gradient_features``: light-insensitive, fixed; the encoder
+            still gets the learned features beside the cost volume).
+        cost_aggregation: each plane's cost averaged over this odd window of feature pixels before the encoder
+            sees it (1 = none, ManyDepth); a per-pixel cost of few channels is mostly noise
+            (``experiments/cost_volume_information.py``).
+        cost_normalisation: "none" (ManyDepth) or "standardise": each pixel's costs minus their mean over the
+            planes, over their spread (:func:`standardise_cost`), so the planes' differences, not the cost's
+            level, reach the encoder (``experiments/cost_volume_upper_bound.py``).
     """
 
     def __init__(
@@ -134,8 +152,22 @@ class DepthNet(nn.Module):
         chunk: int | None = None,
         scales: tuple[int, ...] = (0, 1, 2, 3),
         range_momentum: float = defaults.RANGE_MOMENTUM,
+        matching: str = defaults.MATCHING,
+        cost_aggregation: int = defaults.COST_AGGREGATION,
+        cost_normalisation: str = defaults.COST_NORMALISATION,
     ):
         super().__init__()
+        if cost_normalisation not in COST_NORMALISATIONS:
+            raise ValueError(
+                f"cost_normalisation must be one of {COST_NORMALISATIONS}, got {cost_normalisation!r}"
+            )
+        self.cost_normalisation = cost_normalisation
+        if cost_aggregation < 1 or cost_aggregation % 2 == 0:
+            raise ValueError(f"cost_aggregation must be an odd window >= 1, got {cost_aggregation}")
+        self.cost_aggregation = int(cost_aggregation)
+        if matching not in MATCHING_FEATURES:
+            raise ValueError(f"matching must be one of {MATCHING_FEATURES}, got {matching!r}")
+        self.matching = matching
         if 0 not in scales:
             raise ValueError(f"scales must include 0 (the full-resolution output), got {scales}")
         if not 0 < min_depth < max_depth:
@@ -165,7 +197,10 @@ class DepthNet(nn.Module):
 
     # ------------------------------------------------------------------------------------------------------
     def match_features(self, images: torch.Tensor) -> torch.Tensor:
-        """Matching features ``B,64,H/4,W/4`` of images ``B,3,H,W`` in [0, 1] (what a streaming cache keeps)."""
+        """Matching features ``B,C,H/4,W/4`` of images ``B,3,H,W`` in [0, 1] (what a streaming cache keeps):
+        the learned 64-channel map, or the 2 gradient channels with ``matching="gradients"``."""
+        if self.matching == "gradients":
+            return gradient_features(images, MATCHING_STRIDE)
         return self.feature_extractor(images)[1]
 
     @torch.no_grad()
@@ -239,6 +274,7 @@ class DepthNet(nn.Module):
         self._check_inputs(target, sources, source_features, src_from_tgt, K, src_valid, zero_cost_volume)
         B, _, H, W = target.shape
         half, tgt_feat = self.feature_extractor(target)
+        tgt_match = gradient_features(target, MATCHING_STRIDE) if self.matching == "gradients" else tgt_feat
         lookup_given = sources is not None or source_features is not None
         if self.use_cost_volume and lookup_given:
             if source_features is None:
@@ -246,7 +282,14 @@ class DepthNet(nn.Module):
                 # The lookup branch carries no gradient (ManyDepth); no_grad also saves the activations.
                 with torch.no_grad():
                     source_features = self.match_features(sources.flatten(0, 1)).unflatten(0, (B, V))
-            cost = self.cost_volume(tgt_feat, source_features, src_from_tgt, feature_intrinsics(K), src_valid)
+            cost = self.cost_volume(
+                tgt_match, source_features, src_from_tgt, feature_intrinsics(K), src_valid
+            )
+            if self.cost_aggregation > 1:
+                k = self.cost_aggregation
+                cost = F.avg_pool2d(cost, k, stride=1, padding=k // 2, count_include_pad=False)
+            if self.cost_normalisation == "standardise":
+                cost = standardise_cost(cost)
         else:
             cost = tgt_feat.new_zeros(B, self.num_bins, *tgt_feat.shape[-2:])
         if zero_cost_volume is not None:
@@ -267,4 +310,5 @@ class DepthNet(nn.Module):
         outputs["depth"] = outputs[("depth", 0)]
         outputs["cost_volume"] = cost
         outputs["features"] = features
+        outputs["matching_features"] = tgt_match
         return outputs

@@ -19,9 +19,17 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
-from geometry.camera import inverse_se3
+from geometry.camera import inverse_se3, sweep_span
+from learning.depth_net import feature_intrinsics
 
-__all__ = ["PartTimer", "predict_batch", "StreamingDepth"]
+__all__ = [
+    "LOOKUP_PARALLAX",
+    "PartTimer",
+    "SingleFrameModel",
+    "StreamingDepth",
+    "parse_lookup",
+    "predict_batch",
+]
 
 
 class PartTimer:
@@ -62,19 +70,32 @@ class PartTimer:
         self._handles.clear()
 
 
-def _parts(model) -> dict[str, nn.Module]:
-    dn = model.depth_net
-    return {
-        "features": dn.feature_extractor,
-        "pose": model.pose_net,
-        "cost_volume": dn.cost_volume,
-        "decoder": dn.decoder,
-    }
+class SingleFrameModel(nn.Module):
+    """A single-frame depth network and its pose network (the AF-SfMLearner-style teacher) behind the
+    student's inference interface, so streaming, reconstruction and evaluation run it as V = 1: ``forward``
+    takes no lookup frames, ``pose_net`` chains the camera poses as the student's does."""
+
+    def __init__(self, teacher: nn.Module):
+        super().__init__()
+        self.teacher = teacher
+        self.pose_net = teacher.pose_net
+
+    def timed_parts(self) -> dict[str, nn.Module]:
+        return {
+            "encoder": self.teacher.depth_encoder,
+            "pose": self.pose_net,
+            "decoder": self.teacher.depth_decoder,
+        }
+
+    def forward(self, target, sources=None, src_from_tgt=None, K=None, source_features=None, **_) -> dict:
+        if sources is not None or src_from_tgt is not None or source_features is not None:
+            raise ValueError("a single-frame model takes no lookup frames (V = 1)")
+        return {"depth": self.teacher.predict_depth(target), "matching_features": None}
 
 
 @contextmanager
 def timed(model, device: torch.device):
-    timer = PartTimer(_parts(model), sync_cuda=device.type == "cuda")
+    timer = PartTimer(model.timed_parts(), sync_cuda=device.type == "cuda")
     try:
         yield timer
     finally:
@@ -84,8 +105,8 @@ def timed(model, device: torch.device):
 def _finish_times(timer: PartTimer, total: float) -> dict[str, float]:
     t = dict(timer.times)
     t.setdefault("cost_volume", 0.0)
-    # What the hooks did not see: reduce conv + layer2-4 (the encoder) and glue.
-    t["encoder"] = max(0.0, total - sum(t.values()))
+    # What the hooks did not see (the student's reduce conv and layer2-4, glue) counts as the encoder.
+    t["encoder"] = t.get("encoder", 0.0) + max(0.0, total - sum(t.values()))
     t["total"] = total
     return t
 
@@ -127,24 +148,89 @@ def predict_batch(
     return {"depth": out["depth"], "src_from_tgt": src_from_tgt, "times": times, "outputs": out}
 
 
-class StreamingDepth:
-    """Depth and camera poses of a video, one frame at a time, with V cached source frames.
+LOOKUP_PARALLAX = "parallax"
+MIN_SWEEP_PX = 2.0  # the sweep span (feature pixels) a lookup frame should give; see docs/multi_frame.md
+LOOKUP_BUFFER = 8  # recent frames that the parallax selection chooses from
 
-    Args: model (``MultiFrameDepthModel`` in eval mode); K ``1,3,3`` at the frames' size; num_sources V.
+
+def parse_lookup(text: str | int) -> int | str:
+    """``"parallax"`` or a frame step ``k >= 1`` (given as an int or its text)."""
+    if text == LOOKUP_PARALLAX:
+        return LOOKUP_PARALLAX
+    try:
+        step = int(text)
+    except (TypeError, ValueError):
+        step = 0
+    if step < 1:
+        raise ValueError(f"lookup must be {LOOKUP_PARALLAX!r} or a frame step >= 1, got {text!r}")
+    return step
+
+
+class StreamingDepth:
+    """Depth and camera poses of a video, one frame at a time, with cached lookup frames.
+
+    Args: model (``MultiFrameDepthModel`` in eval mode, or a single-frame model with ``num_sources=0``); K
+    ``1,3,3`` at the frames' size; num_sources: V - 1 lookup frames; lookup: which earlier frames they are:
+
+    - a frame step k: frames t - k, t - 2k, ... (1: the previous frames, as the paper); before they exist,
+      those that do, else the earliest cached frame;
+    - ``"parallax"``: of the last ``buffer`` frames, the newest whose plane sweep moves a pixel's match by at
+      least ``min_sweep_px`` feature pixels between the near and far planes of the learned depth range
+      (:func:`geometry.camera.sweep_span` with the chained poses), as keyframe-based SLAM picks frames by
+      baseline; where fewer reach it, those with the widest sweep. Pauses then do not starve the cost volume.
+
     ``push(frame)`` returns ``depth`` ``1,1,H,W``, ``world_from_camera`` ``4,4`` (the first frame is the
-    world; later ones chain the pose network's consecutive relative poses), ``sources_used`` and ``times``.
+    world; later ones chain the pose network's consecutive relative poses), ``sources_used``,
+    ``source_ages`` (frames back, newest first), ``sweep_px`` (their sweep spans) and ``times``.
     """
 
-    def __init__(self, model, K: torch.Tensor, num_sources: int = 2):
+    def __init__(
+        self,
+        model,
+        K: torch.Tensor,
+        num_sources: int = 2,
+        lookup: int | str = 1,
+        min_sweep_px: float = MIN_SWEEP_PX,
+        buffer: int = LOOKUP_BUFFER,
+    ):
         if num_sources < 0:
             raise ValueError(f"num_sources must be >= 0, got {num_sources}")
+        self.lookup = parse_lookup(lookup)
+        if self.lookup == LOOKUP_PARALLAX and buffer < num_sources:
+            raise ValueError(f"buffer ({buffer}) must hold at least num_sources ({num_sources}) frames")
         self.model = model
         self.K = K
         self.num_sources = num_sources
-        self.cache: collections.deque = collections.deque(maxlen=max(1, num_sources))
+        self.min_sweep_px = float(min_sweep_px)
+        size = buffer if self.lookup == LOOKUP_PARALLAX else num_sources * self.lookup
+        self.cache: collections.deque = collections.deque(maxlen=max(1, size))
         self.prev_image: torch.Tensor | None = None
         self.world_from_prev: torch.Tensor | None = None
         self.count = 0
+
+    def _spans(self, world_from_cam: torch.Tensor) -> torch.Tensor:
+        """Sweep span (feature pixels) of every cached frame as a lookup frame of the current one."""
+        feats = self.cache[0][0]
+        r = self.model.depth_net.cost_volume.depth_range
+        src_from_tgt = torch.cat([inverse_se3(c[1]) @ world_from_cam for c in self.cache])
+        K_feat = feature_intrinsics(self.K)[0]
+        return sweep_span(K_feat, src_from_tgt, float(r.d_min), float(r.d_max), feats.shape[-2:], 2)
+
+    def _sources(self, world_from_cam: torch.Tensor) -> tuple[list, list[int], list[float]]:
+        """The chosen cached (features, world_from_camera), newest first, their ages and sweep spans."""
+        n = len(self.cache)
+        if n == 0 or self.num_sources == 0:
+            return [], [], []
+        spans = self._spans(world_from_cam).tolist()
+        if self.lookup == LOOKUP_PARALLAX:
+            newest_first = list(range(n - 1, -1, -1))
+            picked = [i for i in newest_first if spans[i] >= self.min_sweep_px][: self.num_sources]
+            rest = sorted((i for i in newest_first if i not in picked), key=lambda i: -spans[i])
+            picked = sorted(picked + rest[: self.num_sources - len(picked)], reverse=True)
+        else:
+            step = self.lookup
+            picked = [n - i * step for i in range(1, self.num_sources + 1) if i * step <= n] or [0]
+        return [self.cache[i] for i in picked], [n - i for i in picked], [spans[i] for i in picked]
 
     @torch.no_grad()
     def push(self, frame: torch.Tensor) -> dict:
@@ -158,24 +244,27 @@ class StreamingDepth:
                 # One pose estimate per frame: earlier (previous frame) -> later (this frame).
                 cur_from_prev = self.model.pose_net(self.prev_image, frame)
                 world_from_cam = self.world_from_prev @ inverse_se3(cur_from_prev)
-            sources_used = len(self.cache) if self.num_sources > 0 else 0
-            if sources_used:
-                feats = torch.stack([c[0] for c in self.cache], 1)  # 1,V,64,h,w (newest last)
-                src_from_tgt = torch.stack([inverse_se3(c[1]) @ world_from_cam for c in self.cache], 1)
+            sources, ages, spans = self._sources(world_from_cam)
+            if sources:
+                feats = torch.stack([c[0] for c in sources], 1)  # 1,V,C,h,w
+                src_from_tgt = torch.stack([inverse_se3(c[1]) @ world_from_cam for c in sources], 1)
                 out = self.model(frame, None, src_from_tgt, self.K, source_features=feats)
             else:
                 out = self.model(frame, None, None, self.K)
             if device.type == "cuda":
                 torch.cuda.synchronize()
             times = _finish_times(timer, time.perf_counter() - t0)
-        # The target's matching features were computed by the forward pass itself: cache them.
-        self.cache.append((out["features"][1], world_from_cam))
+        if self.num_sources > 0:
+            # The target's matching features were computed by the forward pass itself: cache them.
+            self.cache.append((out["matching_features"], world_from_cam))
         self.prev_image, self.world_from_prev = frame, world_from_cam
         self.count += 1
         return {
             "depth": out["depth"],
             "world_from_camera": world_from_cam[0],
-            "sources_used": sources_used,
+            "sources_used": len(sources),
+            "source_ages": ages,
+            "sweep_px": spans,
             "times": times,
             "outputs": out,
         }

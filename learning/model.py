@@ -61,6 +61,9 @@ class ModelSettings:
     cost_volume_chunk: int | None = None  # None: sized automatically
     translation_scale: float = defaults.TRANSLATION_SCALE
     cost_volume: bool = True
+    matching: str = defaults.MATCHING
+    cost_aggregation: int = defaults.COST_AGGREGATION
+    cost_normalisation: str = defaults.COST_NORMALISATION
     patch: str = "learnable"
     scale_band_mm: tuple[float, float] = (20.0, 80.0)  # where the gauge term lets the depth scale roam
     # The photometric term warps with the classical two-view pose where the batch's prior is trusted: its
@@ -93,6 +96,9 @@ class MultiFrameDepthModel(nn.Module):
             use_cost_volume=s.cost_volume,
             chunk=s.cost_volume_chunk,
             range_momentum=s.range_momentum,
+            matching=s.matching,
+            cost_aggregation=s.cost_aggregation,
+            cost_normalisation=s.cost_normalisation,
         )
         self.pose_net = PoseNet(pretrained_path=pretrained, translation_scale=s.translation_scale)
         self.patchmatch = (
@@ -109,6 +115,17 @@ class MultiFrameDepthModel(nn.Module):
         init_disparity_bias(
             self.depth_net.decoder, (s.d_min_init * s.d_max_init) ** 0.5, s.min_depth, s.max_depth
         )
+
+    def timed_parts(self) -> dict[str, nn.Module]:
+        """The parts whose forward time inference reports (``learning.inference``); the rest of the forward
+        pass (reduce conv, layer2-4) is reported as the encoder."""
+        dn = self.depth_net
+        return {
+            "features": dn.feature_extractor,
+            "pose": self.pose_net,
+            "cost_volume": dn.cost_volume,
+            "decoder": dn.decoder,
+        }
 
     # ------------------------------------------------------------------------------------------------------
     # Poses

@@ -49,6 +49,7 @@ class EvaluateOptions:
     colmap: bool = False
     sweep: tuple[int, ...] = DEFAULT_SWEEP
     device: str | None = None
+    teacher: Path | None = None  # a teacher checkpoint scored beside each sweep row (single frame)
     colmap_max_size: int = 1024
     colmap_min_tri_angle: float = 4.0
     progress: bool = True
@@ -108,7 +109,17 @@ def evaluate(opts: EvaluateOptions) -> dict:
 
     frames, frames_from = source_frames(rec, gt)
     metrics["sweep"] = frame_sweep(
-        rec, frames, gt, opts.sweep, notes, points, opts.min_depth, opts.max_depth, opts.device, opts.progress
+        rec,
+        frames,
+        gt,
+        opts.sweep,
+        notes,
+        points,
+        opts.min_depth,
+        opts.max_depth,
+        opts.device,
+        opts.progress,
+        opts.teacher,
     )
 
     if seq.has_poses:
@@ -153,6 +164,8 @@ def evaluate(opts: EvaluateOptions) -> dict:
         "colmap_min_tri_angle": opts.colmap_min_tri_angle,
         "views": info["num_sources"] + 1,
         "num_sources": info["num_sources"],
+        "lookup": info.get("lookup", 1),
+        "teacher": str(opts.teacher) if opts.teacher else None,
         "refine": info["refine"],
         "num_frames": n,
         "model": info["model"]["source"],

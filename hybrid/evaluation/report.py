@@ -53,6 +53,12 @@ def add_metrics_section(rep: HtmlReport, m: dict, recon_dir: Path) -> None:
             [f"sweep V = {row['V']} ({row['kind']})", row.get("n_frames")]
             + [c for k in keys for c in _ci(row.get(k))]
         )
+        if "teacher" in row:
+            t = row["teacher"]
+            depth_rows.append(
+                [f"teacher (single frame), frames of V = {row['V']}", t.get("n_frames")]
+                + [c for k in keys for c in _ci(t.get(k))]
+            )
     if "sfm_depth" in m:
         d = m["sfm_depth"]
         depth_rows.append(["at SfM points", d.get("n_frames")] + [c for k in keys for c in _ci(d.get(k))])

@@ -85,6 +85,9 @@ def format_metrics(m: dict) -> str:
     for r in m["sweep"]["results"]:
         name = f"V={r['V']} ({r['kind']})"
         rows[name], frames[name] = r, str(r["n_frames"])
+        if "teacher" in r:  # the single-frame teacher on the same frames
+            name = f"  teacher, frames of V={r['V']}"
+            rows[name], frames[name] = r["teacher"], str(r["teacher"]["n_frames"])
     if "colmap" in m and "depth_agreement" in m["colmap"]:
         rows["at COLMAP points"] = m["colmap"]["depth_agreement"]
         frames["at COLMAP points"] = str(m["colmap"]["depth_agreement"]["n_frames"])

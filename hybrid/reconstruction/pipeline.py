@@ -45,19 +45,23 @@ from hybrid.data.readers import read_sequence
 from hybrid.data.sequence import Sequence
 from hybrid.errors import ReconstructionError
 from hybrid.io import write_json
-from hybrid.models import UNTRAINED_WARNING, LoadedModel, load_student, pick_device
+from hybrid.models import UNTRAINED_WARNING, LoadedModel, load_model, pick_device
 from hybrid.outputs import check_output, finish_output, temporary_output
 from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
 from hybrid.reconstruction.intrinsics import estimate_intrinsics
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
 from hybrid.report import cloud_figure, colorize_depth, trajectory_figure
+from learning.inference import parse_lookup
 
 __all__ = ["REFINE_DEFAULT", "ReconstructOptions", "default_out_dir", "reconstruct"]
 
 logger = logging.getLogger(__name__)
 
 WRITTEN_BY = "hybrid.reconstruct"
+DEFAULT_VIEWS = 3
+# Lookup frames by default: 1 = the previous frames, as the paper; "parallax" = chosen by sweep span.
+DEFAULT_LOOKUP = 1
 # Pose-graph refinement by default? Chosen from experiments/pose_graph_refinement (README, "Results").
 REFINE_DEFAULT = False
 
@@ -85,7 +89,9 @@ class ReconstructOptions:
     sequence: Path
     out: Path | None = None
     checkpoint: Path | None = None
-    views: int = 3  # V, the paper's test frames per target: the target and V - 1 earlier frames
+    views: int | None = None  # V, the paper's test frames per target (the target and V - 1 earlier frames);
+    # None: DEFAULT_VIEWS for a student, 1 for a single-frame teacher
+    lookup: int | str = DEFAULT_LOOKUP  # which earlier frames: a frame step k, or "parallax"
     refine: bool = REFINE_DEFAULT
     max_frames: int | None = None  # use only the first N frames
     size: tuple[int, int] | None = None  # (width, height) network input override
@@ -111,18 +117,27 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         if opts.max_frames < 1:
             raise ReconstructionError(f"--frames must be >= 1, got {opts.max_frames}")
         seq = seq.subset(range(min(opts.max_frames, len(seq))))
-    if int(opts.views) < 1:
-        raise ReconstructionError(f"--views must be >= 1 (1 = single frame), got {opts.views}")
-    V = int(opts.views) - 1  # cached lookup frames of the cost volume
-    if len(seq) < V + 1:
-        raise ReconstructionError(
-            f"{path}: {len(seq)} frame(s), but --views {V + 1} needs at least {V + 1}; pass a smaller --views"
-        )
+    try:
+        lookup = parse_lookup(opts.lookup)
+    except ValueError as e:
+        raise ReconstructionError(f"--lookup: {e}") from None
     if seq.K is None and not opts.estimate_intrinsics:
         raise ReconstructionError(_missing_intrinsics_message(seq, path))
 
     device = pick_device(opts.device)
-    loaded = load_student(opts.checkpoint, device, opts.default_weights)
+    loaded = load_model(opts.checkpoint, device, opts.default_weights)
+    views = opts.views if opts.views is not None else (1 if loaded.single_frame else DEFAULT_VIEWS)
+    if int(views) < 1:
+        raise ReconstructionError(f"--views must be >= 1 (1 = single frame), got {views}")
+    if loaded.single_frame and int(views) != 1:
+        raise ReconstructionError(
+            f"{opts.checkpoint}: a single-frame teacher checkpoint runs with --views 1 only, got --views {views}"
+        )
+    V = int(views) - 1  # cached lookup frames of the cost volume
+    if len(seq) < V + 1:
+        raise ReconstructionError(
+            f"{path}: {len(seq)} frame(s), but --views {V + 1} needs at least {V + 1}; pass a smaller --views"
+        )
     width, height = opts.size or (loaded.cfg.data.width, loaded.cfg.data.height)
 
     warnings: list[str] = []
@@ -147,7 +162,9 @@ def reconstruct(opts: ReconstructOptions) -> dict:
             logger.warning(warnings[-1])
             seq = replace(seq, K=K_est)
         plan = plan_frames(seq, width, height)
-        info = _run_and_write(seq, plan, loaded, V, opts, tmp, device, warnings, intrinsics, path, wall0)
+        info = _run_and_write(
+            seq, plan, loaded, V, lookup, opts, tmp, device, warnings, intrinsics, path, wall0
+        )
         finish_output(tmp, out, WRITTEN_BY)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -157,11 +174,25 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     return info
 
 
+def _lookup_summary(inference) -> dict:
+    """How far back the lookup frames were and how much parallax they gave (median over the frames)."""
+    ages = [np.mean(a) for a in inference.source_ages if a]
+    spans = [np.mean(s) for s in inference.sweep_px if s]
+    if not ages:
+        return {"frames_with_lookup": 0}
+    return {
+        "frames_with_lookup": len(ages),
+        "median_age": float(np.median(ages)),
+        "median_sweep_px": float(np.median(spans)),
+    }
+
+
 def _run_and_write(
     seq: Sequence,
     plan: FramePlan,
     loaded: LoadedModel,
     V: int,
+    lookup: int | str,
     opts: ReconstructOptions,
     tmp: Path,
     device: torch.device,
@@ -181,7 +212,7 @@ def _run_and_write(
     vis_range = None
     inference = None
     net_t0 = time.perf_counter()
-    with closing(run_inference(loaded.model, plan, V, device, skip, opts.progress)) as frames:
+    with closing(run_inference(loaded.model, plan, V, device, skip, opts.progress, lookup=lookup)) as frames:
         for i, res in frames:
             inference = res["inference"]
             depth = res["depth_full"]
@@ -268,6 +299,8 @@ def _run_and_write(
         "frame_signatures": signatures,  # so that hybrid.evaluate can tell another sequence's ground truth
         "views": V + 1,
         "num_sources": V,
+        "lookup": lookup,
+        "lookup_frames": _lookup_summary(inference),
         "refine": bool(opts.refine),
         "skip_deltas": list(SKIP_DELTAS) if opts.refine else [],
         "input_size": [W, H],

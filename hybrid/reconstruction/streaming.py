@@ -20,7 +20,6 @@ from geometry.camera import inverse_se3
 from geometry.posegraph import refine_pose_graph
 from hybrid.reconstruction.frames import FramePlan
 from learning.inference import StreamingDepth
-from learning.model import MultiFrameDepthModel
 
 __all__ = ["SKIP_DELTAS", "SequenceInference", "run_inference", "refine_trajectory"]
 
@@ -35,28 +34,32 @@ class SequenceInference:
     """Frame-by-frame depth and poses with V cached sources, plus the pose-graph edges.
 
     ``push(image)`` takes an RGB uint8 frame at the network's input size and returns ``depth`` (float32
-    ``h,w``), ``world_from_camera`` (4x4, chained; frame 0 is the world), ``sources_used`` and ``times``
+    ``h,w``), ``world_from_camera`` (4x4, chained; frame 0 is the world), ``sources_used``, ``source_ages``
+    and ``sweep_px`` (which lookup frames, ``lookup`` as ``learning.inference.StreamingDepth``) and ``times``
     (seconds per part). ``edges`` collects ``{(i, j): i_from_j}``: the consecutive ones from the chain and,
     for each d in ``skip_deltas``, (t - d, t) from the PoseNet on that frame pair.
     """
 
     def __init__(
         self,
-        model: MultiFrameDepthModel,
+        model,
         K_net: np.ndarray,
         num_sources: int,
         device: torch.device | str = "cpu",
         skip_deltas: tuple[int, ...] = SKIP_DELTAS,
+        lookup: int | str = 1,
     ):
         self.device = torch.device(device)
         self.model = model
         K = torch.as_tensor(np.asarray(K_net), dtype=torch.float32, device=self.device)[None]
-        self.stream = StreamingDepth(model, K, num_sources=num_sources)
+        self.stream = StreamingDepth(model, K, num_sources=num_sources, lookup=lookup)
         self.skip_deltas = tuple(int(d) for d in skip_deltas)
         self.recent: deque = deque(maxlen=max(self.skip_deltas, default=0) or 1)
         self.poses: list[np.ndarray] = []
         self.edges: dict[tuple[int, int], np.ndarray] = {}
         self.times: dict[str, float] = {}
+        self.source_ages: list[list[int]] = []  # per frame: how many frames back its lookup frames are
+        self.sweep_px: list[list[float]] = []  # per frame: their sweep spans (feature pixels)
 
     @torch.no_grad()
     def push(self, image: np.ndarray) -> dict:
@@ -81,22 +84,27 @@ class SequenceInference:
         if self.skip_deltas:
             self.recent.append(frame)
         self.poses.append(T)
+        self.source_ages.append(out["source_ages"])
+        self.sweep_px.append(out["sweep_px"])
         return {
             "depth": out["depth"][0, 0].float().cpu().numpy(),
             "world_from_camera": T,
             "sources_used": out["sources_used"],
+            "source_ages": out["source_ages"],
+            "sweep_px": out["sweep_px"],
             "times": times,
         }
 
 
 def run_inference(
-    model: MultiFrameDepthModel,
+    model,
     plan: FramePlan,
     num_sources: int,
     device: torch.device | str = "cpu",
     skip_deltas: tuple[int, ...] = SKIP_DELTAS,
     progress: bool = True,
     desc: str = "depth",
+    lookup: int | str = 1,
 ) -> Iterator[tuple[int, dict]]:
     """Yield ``(i, result)`` per frame, where result is ``SequenceInference.push``'s dict plus ``depth_full``
     (float32 at the input resolution). The ``SequenceInference`` is the generator's ``inference`` attribute
@@ -104,7 +112,7 @@ def run_inference(
     when leaving early, so that its progress bar ends its line at once."""
     from tqdm import tqdm
 
-    inference = SequenceInference(model, plan.K_net, num_sources, device, skip_deltas)
+    inference = SequenceInference(model, plan.K_net, num_sources, device, skip_deltas, lookup)
     n = len(plan.net_sequence)
     with tqdm(
         range(n), desc=desc, unit="frame", disable=not progress, file=sys.stderr, mininterval=0.5

@@ -11,6 +11,8 @@ import torch
 
 from experiments import (
     accuracy_synthetic,
+    cost_volume_information,
+    cost_volume_upper_bound,
     loss_landscape,
     param_counts,
     pose_graph_refinement,
@@ -57,14 +59,29 @@ def test_accuracy_synthetic(checkpoints, tmp_path):
     student, teacher = checkpoints
     out = tmp_path / "acc.json"
     args = [str(student), "--teacher", str(teacher), "--sequences", "2", "--frames", "4", "--out", str(out)]
-    report = accuracy_synthetic.main(args + ["--views", "3", "--threads", "1"])
-    assert _written(out)["seeds"] == [1000, 1001] and set(report["by_scene"]) == {"lumen", "surface"}
-    rows = report["results"]
-    assert set(rows) == {"trained", "untrained", "constant", "teacher (single frame)"}
-    # V = 3: only frames 2 and 3 of each sequence have two earlier frames, so 4 frames are scored
-    assert all(rows[k]["n_frames"] == 4 and 0 <= rows[k]["abs_rel"]["mean"] < 1 for k in rows)
+    report = accuracy_synthetic.main(args + ["--views", "1,3", "--untrained", "--threads", "1"])
+    assert _written(out)["seeds"] == [1000, 1001]
+    rows = {(r["V"], r["model"]): r for r in report["rows"]}
+    assert set(rows) == {(v, m) for v in (1, 3) for m in ("student", "untrained", "teacher", "constant")}
+    # V = 3: only frames 2 and 3 of each sequence have two earlier frames, so 4 frames are scored; V = 1: all 8
+    assert all(r["all"]["n_frames"] == (4 if v == 3 else 8) for (v, _), r in rows.items())
+    assert all(set(r) >= {"lumen", "surface"} and 0 <= r["all"]["abs_rel"]["mean"] < 1 for r in rows.values())
     # this "trained" student is the untrained one's twin (same seed): the two rows agree
-    assert rows["trained"]["abs_rel"]["mean"] == pytest.approx(rows["untrained"]["abs_rel"]["mean"], rel=1e-5)
+    a, b = rows[(3, "student")]["all"]["abs_rel"]["mean"], rows[(3, "untrained")]["all"]["abs_rel"]["mean"]
+    assert a == pytest.approx(b, rel=1e-5)
+    # the single-frame rows are one model scored on each V's frames: V = 1 holds frames 0-3, V = 3 frames 2-3
+    assert rows[(1, "teacher")]["all"] != rows[(3, "teacher")]["all"]
+    assert "v1_worse_than_v2" not in report["summary"]  # no V = 2 row
+
+
+def test_accuracy_synthetic_parallax_lookup(checkpoints, tmp_path):
+    student, _ = checkpoints
+    out = tmp_path / "acc.json"
+    report = accuracy_synthetic.main(
+        [str(student), "--sequences", "1", "--frames", "3", "--views", "2", "--lookup", "parallax"]
+        + ["--out", str(out), "--threads", "1"]
+    )
+    assert report["lookup"] == "parallax" and report["rows"][0]["all"]["n_frames"] == 2
 
 
 def test_probe_cost_volume(checkpoints, tmp_path):
@@ -121,6 +138,40 @@ def test_pose_oracle_every_mode(tmp_path):
         curve = report["modes"][mode]["curve"]
         assert [s for s, _ in curve] == [1, 2] and all(0 < a < 1 for _, a in curve), (mode, curve)
     assert _written(out)["steps"] == 2
+
+
+def test_cost_volume_information(tmp_path):
+    out = tmp_path / "info.json"
+    report = cost_volume_information.main(
+        ["--sizes", "64x64", "--steps", "1", "2", "--strides", "4", "--planes", "8", "--frames", "4"]
+        + ["--sequences", "2", "--window", "3", "--out", str(out), "--threads", "1"]
+    )
+    rows = report["rows"]
+    assert [(r["features"], r["step"]) for r in rows] == [
+        (f, s) for f in ("gradients", "resnet") for s in (1, 2)
+    ]
+    for r in rows:
+        assert r["feature_size"] == [16, 16] and r["sweep_span_px_median"] > 0
+        assert all(0 < r[f"{s}_{k}"] < 5 for s in ("lumen", "surface") for k in ("cv", "constant"))
+    # two frames apart the camera has moved about twice as far: about twice the sweep
+    g1, g2 = rows[0]["sweep_span_px_median"], rows[1]["sweep_span_px_median"]
+    assert 1.3 < g2 / g1 < 3.0
+    assert _written(out)["rows"] == rows
+
+
+def test_cost_volume_upper_bound(tmp_path):
+    out = tmp_path / "bound.json"
+    args = ["--preset", "smoke", "--steps", "2", "--every", "1", "--held-out-sequences", "1"]
+    args += ["--held-out-frames", "4", "--lookup-step", "2", "--set", "data.synth_frames=6"]
+    report = cost_volume_upper_bound.main([*args, "--out", str(out), "--threads", "1"])
+    for name in cost_volume_upper_bound.VARIANTS:
+        curve = report["variants"][name]["curve"]
+        assert [c[0] for c in curve] == [1, 2] and all(0 < a < 1 and 0 < b < 1 for _, a, b in curve)
+    # the two variants train different networks from one initialisation
+    assert (
+        report["variants"]["zero_cost_volume"]["curve"] != report["variants"]["gt_pose_cost_volume"]["curve"]
+    )
+    assert _written(out)["lookup_step"] == 2
 
 
 def test_two_view_pose(checkpoints, tmp_path):

@@ -17,6 +17,7 @@ from geometry.camera import (
     read_tum,
     resize_intrinsics,
     scale_intrinsics,
+    sweep_span,
     transform_points,
     write_tum,
 )
@@ -122,3 +123,20 @@ def test_tum_bad_line_names_file(tmp_path):
     path.write_text("0 1 2 3 0 0 0\n")
     with pytest.raises(ValueError, match=r"poses.txt:1"):
         read_tum(path)
+
+
+def test_sweep_span_by_hand():
+    """A sideways move of t mm shifts every pixel by f t / d: between planes at 10 and 20 mm, f t (1/10 - 1/20)."""
+    K = torch.tensor([[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]])
+    sideways = torch.eye(4).repeat(3, 1, 1)
+    sideways[0, 0, 3] = 2.0  # 50 * 2 * 0.05 = 5 px at every pixel
+    sideways[1, 1, 3] = -0.4  # 1 px
+    sideways[2, :3, :3] = axis_angle_to_matrix(torch.tensor([[0.0, 0.05, 0.0]]))[0]  # a turn: no parallax
+    span = sweep_span(K, sideways, 10.0, 20.0, (24, 32), grid_step=2)
+    assert torch.allclose(span, torch.tensor([5.0, 1.0, 0.0], dtype=span.dtype), atol=1e-6)
+    # moving forward: no parallax at the principal point, growing with the distance from it
+    forward = torch.eye(4)[None].clone()
+    forward[0, 2, 3] = -2.0
+    assert 0 < sweep_span(K, forward, 10.0, 20.0, (24, 32))[0] < 5.0
+    with pytest.raises(ValueError, match="3,3"):
+        sweep_span(K[None], sideways, 10.0, 20.0, (24, 32))

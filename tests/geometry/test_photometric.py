@@ -3,7 +3,7 @@ import pytest
 import torch
 from skimage.metrics import structural_similarity
 
-from geometry.photometric import edge_aware_smoothness, photometric_error, ssim
+from geometry.photometric import edge_aware_smoothness, gradient_features, photometric_error, ssim
 
 
 def test_ssim_matches_scikit_image_away_from_border():
@@ -46,3 +46,16 @@ def test_smoothness_scale_invariant_and_edge_aware():
     # Strong image edges lower the penalty of the same disparity gradients.
     edges = torch.rand(1, 3, 16, 16) * 5
     assert edge_aware_smoothness(disp, edges) < edge_aware_smoothness(disp, flat)
+
+
+def test_gradient_features_ignore_a_gain_and_move_with_the_image():
+    """The moving light scales brightness (a gain per pixel, smooth): the features must not change; a shift
+    of the image shifts them; feature pixel j sits at input pixel stride * j."""
+    torch.manual_seed(0)
+    img = torch.nn.functional.interpolate(torch.rand(1, 3, 16, 20), scale_factor=4, mode="bilinear")
+    img = 0.1 + 0.8 * img
+    f = gradient_features(img, stride=2)
+    assert f.shape == (1, 2, 32, 40)
+    assert torch.allclose(gradient_features(0.5 * img, stride=2), f, atol=1e-5)
+    shifted = gradient_features(torch.roll(img, 4, dims=-1), stride=2)
+    assert torch.allclose(shifted[..., 8:-8, 10:-4], f[..., 8:-8, 8:-6], atol=1e-5)

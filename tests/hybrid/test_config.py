@@ -24,6 +24,9 @@ PAPER = {
         "range_momentum": 0.99,  # Sec. 3.2
         "pretrained_path": "",  # the paper used ImageNet weights; none can be downloaded here (README)
         "cost_volume": True,
+        "matching": "learned",  # ManyDepth's learned features
+        "cost_aggregation": 1,
+        "cost_normalisation": "none",
         "patch": "learnable",
         "num_keypoints": 1024,
         "patch_stride": 2,

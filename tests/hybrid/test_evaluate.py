@@ -22,7 +22,7 @@ from hybrid.data.readers import read_sequence
 from hybrid.data.synthetic import generate_sequence
 from hybrid.evaluation import colmap as colmap_check_module
 from hybrid.evaluation.depth import evaluate_depth
-from hybrid.models import build_student
+from hybrid.models import build_student, build_teacher
 from hybrid.reconstruction.report import INFO_NAME
 
 N, W, H = 10, 128, 96
@@ -102,6 +102,54 @@ def test_depth_metrics_equal_a_direct_call_on_the_written_files(evaluated):
     assert row["n_frames"] == N - 2
     for k in DEPTH_KEYS:
         assert row[k]["mean"] == pytest.approx(direct[k]["mean"], rel=1e-5)
+
+
+def test_the_teacher_beside_the_sweep_equals_its_own_reconstruction(evaluated, tmp_path, capsys):
+    """hybrid.reconstruct runs a teacher checkpoint as a single-frame model (V = 1); hybrid.evaluate
+    --teacher scores it on each sweep row's frames; both agree with a direct call on the written files."""
+    root, seq, ckpt, out, _ = evaluated
+    cfg = make_config("smoke")
+    torch.manual_seed(1)
+    teacher = save_checkpoint(
+        tmp_path / "teacher.pt",
+        {
+            "kind": "teacher",
+            "step": 0,
+            "config": config_to_dict(cfg),
+            "model": build_teacher(cfg).state_dict(),
+        },
+    )
+    t_out = _reconstruct(seq, teacher, tmp_path / "teacher_rec")
+    info = json.loads((t_out / INFO_NAME).read_text())
+    assert info["views"] == 1 and info["model"]["kind"] == "teacher" and "depth_range" not in info["model"]
+    assert ev.main([str(out), "--gt", str(seq), "--views", "1,3", "--teacher", str(teacher), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "teacher, frames of V=3" in printed
+    m = json.loads((out / "metrics.json").read_text())
+    for row in m["sweep"]["results"]:
+        first = row["V"] - 1
+        direct = evaluate_depth(
+            _gt_depths(seq, range(first, N)), _pred_depths(t_out, range(first, N)), max_depth=150.0
+        )
+        assert row["teacher"]["n_frames"] == N - first
+        assert row["teacher"]["abs_rel"]["mean"] == pytest.approx(direct["abs_rel"]["mean"], rel=1e-5)
+        assert row["teacher"]["abs_rel"]["mean"] != pytest.approx(row["abs_rel"]["mean"], rel=1e-3)
+    # the teacher's own reconstruction sweeps V = 1 only
+    assert ev.main([str(t_out), "--gt", str(seq), "--views", "1,3", "--quiet"]) == 0
+    m = json.loads((t_out / "metrics.json").read_text())
+    assert [r["V"] for r in m["sweep"]["results"]] == [1]
+    assert "single-frame" in m["sweep"]["skipped"][0]["reason"]
+
+
+def test_the_sweep_chooses_lookup_frames_as_the_reconstruction_did(evaluated, tmp_path):
+    _, seq, ckpt, _, _ = evaluated
+    out = _reconstruct(seq, ckpt, tmp_path / "rec_step2", "--views", "2", "--lookup", "2")
+    info = json.loads((out / INFO_NAME).read_text())
+    assert info["lookup"] == 2 and info["lookup_frames"]["median_age"] == 2
+    assert ev.main([str(out), "--gt", str(seq), "--views", "2", "--quiet"]) == 0
+    row = json.loads((out / "metrics.json").read_text())["sweep"]["results"][0]
+    direct = evaluate_depth(_gt_depths(seq, range(1, N)), _pred_depths(out, range(1, N)), max_depth=150.0)
+    assert row["abs_rel"]["mean"] == pytest.approx(direct["abs_rel"]["mean"], rel=1e-5)
 
 
 def test_pose_metrics_equal_direct_calls(evaluated):

@@ -23,7 +23,7 @@ from hybrid.config import config_to_dict, make_config
 from hybrid.data.readers import read_sequence
 from hybrid.data.sequence import Sequence
 from hybrid.data.synthetic import generate_sequence
-from hybrid.models import build_student, load_student, student_from_record
+from hybrid.models import build_student, build_teacher, load_student, model_from_record
 from hybrid.reconstruction import pipeline
 from hybrid.reconstruction.frames import plan_frames
 from hybrid.reconstruction.report import INFO_NAME
@@ -252,7 +252,7 @@ def test_without_weights_a_fresh_model_runs_with_a_loud_warning(data, tmp_path, 
     info = json.loads((out / INFO_NAME).read_text())
     assert info["model"]["source"] == "untrained" and info["num_frames"] == 3
     # hybrid.evaluate rebuilds the very same untrained weights from reconstruction.json
-    rebuilt = student_from_record(info["model"])
+    rebuilt = model_from_record(info["model"])
     plan = plan_frames(read_sequence(seq_dir), 64, 64)
     _, first = next(run_inference(rebuilt.model, plan, 1, skip_deltas=(), progress=False))
     assert np.array_equal(first["depth_full"], np.load(out / "depth" / "000000.npy"))
@@ -261,12 +261,11 @@ def test_without_weights_a_fresh_model_runs_with_a_loud_warning(data, tmp_path, 
 def _bad_case(root: Path, seq_dir: Path, ckpt: Path, case: str) -> tuple[list[str], str]:
     if case == "missing checkpoint":
         return [str(seq_dir), "--checkpoint", str(root / "nope.pt")], "checkpoint not found"
-    if case == "teacher checkpoint":
-        return [
-            str(seq_dir),
-            "--checkpoint",
-            str(_save_student(root / "t.pt", make_config("smoke"), "teacher")),
-        ], ("'teacher' checkpoint")
+    if case == "teacher checkpoint with --views 3":
+        cfg = make_config("smoke")
+        payload = {"kind": "teacher", "step": 0, "config": config_to_dict(cfg)}
+        teacher = save_checkpoint(root / "t.pt", {**payload, "model": build_teacher(cfg).state_dict()})
+        return [str(seq_dir), "--checkpoint", str(teacher), "--views", "3"], "--views 1 only"
     if case == "other architecture":
         cfg = make_config("smoke")
         path = _save_student(root / "other.pt", make_config("smoke", overrides=["model.num_bins=8"]))
@@ -285,7 +284,13 @@ def _bad_case(root: Path, seq_dir: Path, ckpt: Path, case: str) -> tuple[list[st
 
 @pytest.mark.parametrize(
     "case",
-    ["missing checkpoint", "teacher checkpoint", "other architecture", "no intrinsics", "too few frames"],
+    [
+        "missing checkpoint",
+        "teacher checkpoint with --views 3",
+        "other architecture",
+        "no intrinsics",
+        "too few frames",
+    ],
 )
 def test_bad_input_exits_2_with_one_message_and_no_output(data, tmp_path, capsys, case):
     _, seq_dir, ckpt = data
@@ -349,3 +354,13 @@ def test_estimate_intrinsics_by_colmap_self_calibration(tmp_path):
     assert info["intrinsics"]["source"].startswith("ESTIMATED") and info["intrinsics"]["registered"] >= 12
     assert K[0, 0] == pytest.approx(K_true[0, 0], rel=0.03) and np.allclose(K[:2, 2], K_true[:2, 2])
     assert "estimated by COLMAP self-calibration" in (out / "report.html").read_text()
+
+
+def test_an_unknown_lookup_is_a_usage_error(data, tmp_path, capsys):
+    _, seq_dir, ckpt = data
+    with pytest.raises(SystemExit) as e:
+        rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--lookup", "far", "--out", str(tmp_path / "r")])
+    assert (
+        e.value.code == 2 and "--lookup: lookup must be 'parallax' or a frame step" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "r").exists()

@@ -7,7 +7,13 @@ import torch
 import torch.nn.functional as F
 
 from learning.cost_volume import lowest_cost_depth
-from learning.depth_net import DepthNet, FeatureExtractor, disp_to_depth, feature_intrinsics
+from learning.depth_net import (
+    DepthNet,
+    FeatureExtractor,
+    disp_to_depth,
+    feature_intrinsics,
+    standardise_cost,
+)
 from learning.layers import SkipDecoder
 from learning.resnet import resnet18
 
@@ -107,14 +113,25 @@ def test_depth_inside_fixed_range_not_learned_range():
     assert torch.allclose(out["depth"], torch.full_like(out["depth"], 0.5), rtol=1e-3)
 
 
-def test_cost_volume_matches_a_known_shift():
-    """A textured fronto-parallel plane seen after a sideways move: the cheapest plane is the true depth.
+@pytest.mark.parametrize(
+    "matching, aggregation, normalisation",
+    [("learned", 1, "none"), ("gradients", 1, "none"), ("gradients", 3, "standardise")],
+)
+def test_cost_volume_matches_a_known_shift(matching, aggregation, normalisation):
+    """A textured fronto-parallel plane seen after a sideways move: the cheapest plane is the true depth,
+    with either kind of matching features, aggregated and standardised or not.
 
     fx = 64 px, tx = 8 mm, shift 16 px -> depth fx * tx / 16 = 32 mm. Catches a K not scaled to the 1/4
     feature map (the match would land at 4x the depth) and a wrong pose direction (no match at all).
     """
     torch.manual_seed(2)
-    net = DepthNet(d_min=5.0, d_max=150.0).eval()
+    net = DepthNet(
+        d_min=5.0,
+        d_max=150.0,
+        matching=matching,
+        cost_aggregation=aggregation,
+        cost_normalisation=normalisation,
+    ).eval()
     texture = F.interpolate(torch.rand(1, 3, 32, 36), scale_factor=4, mode="bilinear", align_corners=False)
     target, source = texture[..., 16:144], texture[..., 0:128]  # source(x + 16) = target(x)
     K = _K(1, 128, 128)
@@ -125,12 +142,43 @@ def test_cost_volume_matches_a_known_shift():
     interior = depth[4:-4, 8:-4]  # the left columns of the target are out of the source's view
     assert abs(interior.median().item() - 32.0) < 2.0
     assert ((interior - 32.0).abs() < 4.0).float().mean() > 0.8
+    if aggregation > 1 or normalisation != "none":
+        return
     # Same cost volume as calling the module directly on the 1/4 features with K / 4.
     with torch.no_grad():
         direct = net.cost_volume(
             net.match_features(target), net.match_features(source).unsqueeze(1), poses, feature_intrinsics(K)
         )
     assert torch.allclose(direct, out["cost_volume"], atol=1e-6)
+
+
+def test_cost_aggregation_and_standardisation_transform_the_raw_cost_volume():
+    torch.manual_seed(0)
+    plain = DepthNet(num_bins=8).eval()
+    target, sources, poses, K = _inputs(2, 64, 64, seed=5)
+    valid = torch.tensor([[True, True], [False, False]])  # sample 1 has no lookup frame: its costs are 0
+    with torch.no_grad():
+        raw = plain(target, sources, poses, K, src_valid=valid)["cost_volume"]
+        for window, norm in ((3, "none"), (1, "standardise"), (5, "standardise")):
+            net = DepthNet(num_bins=8, cost_aggregation=window, cost_normalisation=norm).eval()
+            net.load_state_dict(plain.state_dict())  # the options add no parameters
+            cost = net(target, sources, poses, K, src_valid=valid)["cost_volume"]
+            want = F.avg_pool2d(raw, window, 1, window // 2, count_include_pad=False) if window > 1 else raw
+            if norm == "standardise":
+                want = standardise_cost(want)
+                assert cost[0].mean(0).abs().max() < 1e-5
+                # unit spread over the planes, shrunk by the floor (1e-3) where the raw spread is small
+                pre = (
+                    F.avg_pool2d(raw, window, 1, window // 2, count_include_pad=False) if window > 1 else raw
+                )
+                s = pre[0].std(0)
+                assert torch.allclose(cost[0].std(0), s / (s + 1e-3), atol=1e-4)
+            assert torch.allclose(cost, want, atol=1e-5)
+            assert torch.equal(cost[1], torch.zeros_like(cost[1]))  # no source: still an empty cost volume
+    with pytest.raises(ValueError, match="odd"):
+        DepthNet(cost_aggregation=4)
+    with pytest.raises(ValueError, match="matching"):
+        DepthNet(matching="sift")
 
 
 def test_feature_intrinsics_divides_by_stride():

@@ -184,6 +184,67 @@ def test_streaming_equals_batch_forward_with_the_chained_poses():
     assert set(results[5]["times"]) >= {"features", "pose", "cost_volume", "decoder", "encoder", "total"}
 
 
+class _SidewaysPoses(torch.nn.Module):
+    """A pose network stub: the n-th call says the camera moved ``steps[n]`` mm to the right."""
+
+    def __init__(self, steps):
+        super().__init__()
+        self.steps = list(steps)
+
+    def forward(self, earlier, later):
+        T = torch.eye(4)[None].clone()
+        T[0, 0, 3] = -self.steps.pop(0)  # later_from_earlier: points move left as the camera moves right
+        return T
+
+
+def test_streaming_lookup_by_frame_step_and_by_parallax():
+    torch.manual_seed(0)
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8, d_min_init=10.0, d_max_init=150.0)).eval()
+    K = torch.tensor([[[60.0, 0, 47.5], [0, 60, 31.5], [0, 0, 1]]])  # 15 px at the 1/4 matching features
+    frames = torch.rand(6, 1, 3, 64, 96)
+    # a frame step of 2: frames t-2, t-4; before they exist, those that do, else the earliest frame
+    stream = StreamingDepth(model, K, num_sources=2, lookup=2)
+    ages = [stream.push(f)["source_ages"] for f in frames]
+    assert ages == [[], [1], [2], [2], [2, 4], [2, 4]]
+    # by parallax: a slow drift, a jump, a pause. A sideways move of t mm sweeps 15 t (1/10 - 1/150) = 1.4 t px.
+    model.pose_net = _SidewaysPoses([0.5, 0.5, 0.5, 2.0, 0.1])
+    stream = StreamingDepth(model, K, num_sources=1, lookup="parallax", min_sweep_px=2.0)
+    results = [stream.push(f) for f in frames]
+    ages = [r["source_ages"] for r in results]
+    # frame 2: none reaches 2 px, the widest (frame 0); frame 3: frame 0 (1.5 mm); frame 5: frame 3 (2.1 mm)
+    assert ages == [[], [1], [2], [3], [1], [2]]
+    assert results[5]["sweep_px"][0] == pytest.approx(15 * 2.1 * (1 / 10 - 1 / 150), rel=1e-3)
+    # the chosen frame is the one the cost volume matched against
+    world = [r["world_from_camera"] for r in results]
+    with torch.no_grad():
+        ref = model(frames[5], frames[3][None], (torch.linalg.inv(world[3]) @ world[5])[None, None], K)
+    assert torch.allclose(results[5]["depth"], ref["depth"], atol=1e-4)
+    with pytest.raises(ValueError, match="parallax"):
+        StreamingDepth(model, K, lookup="far")
+
+
+def test_the_teacher_runs_as_a_single_frame_model():
+    from learning.inference import SingleFrameModel
+    from learning.teacher import AFTeacher
+
+    torch.manual_seed(0)
+    teacher = AFTeacher().freeze()
+    single = SingleFrameModel(teacher).eval()
+    K = torch.tensor([[[60.0, 0, 47.5], [0, 60, 31.5], [0, 0, 1]]])
+    frames = torch.rand(3, 1, 3, 64, 96)
+    stream = StreamingDepth(single, K, num_sources=0)
+    results = [stream.push(f) for f in frames]
+    with torch.no_grad():
+        assert torch.equal(results[2]["depth"], teacher.predict_depth(frames[2]))
+        cur_from_prev = teacher.pose_net(frames[1], frames[2])
+    world = [r["world_from_camera"] for r in results]
+    assert torch.allclose(torch.linalg.inv(world[2]) @ world[1], cur_from_prev[0], atol=1e-4)
+    assert all(r["sources_used"] == 0 for r in results)
+    assert set(results[2]["times"]) >= {"encoder", "pose", "decoder", "total"}
+    with pytest.raises(ValueError, match="single-frame"):
+        single(frames[0], frames[1][None], torch.eye(4)[None, None], K)
+
+
 @pytest.mark.parametrize("V", [1, 4])
 def test_predict_batch_any_number_of_sources(V):
     model = MultiFrameDepthModel(ModelSettings(num_bins=8)).eval()
@@ -262,4 +323,4 @@ def test_the_patch_mean_leaves_out_keypoints_that_no_source_sees():
     assert not counted[0, :16].any() and counted[0, 16:].all()
     keep = counted & (per < ident)
     assert keep.any()
-    assert float(got) == pytest.approx(float(per[keep].mean()), rel=1e-5)
+    assert float(got.detach()) == pytest.approx(float(per[keep].mean()), rel=1e-5)
