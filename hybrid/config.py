@@ -85,6 +85,9 @@ class LossConfig:
     # Not in the paper: the photometric term warps with the two-view pose, its length fitted to the depth
     # (needs pose_prior > 0, which computes the prior).
     pose_prior_in_photometric: bool = False
+    # ManyDepth's consistency mask: cross-teaching only where the cost volume is not trusted, the photometric
+    # term only where it is (learning.losses.cost_volume_trust); False = the paper's dense cross-teaching
+    consistency_mask: bool = False
 
 
 @dataclass
@@ -363,6 +366,10 @@ def _validate(cfg: TrainConfig, source: str) -> None:
                 raise ConfigError(f"{source}: {section}.{name} is a loss weight and must be >= 0")
     if not any(getattr(cfg.loss, name) > 0 for name in TERM_NAMES):
         raise ConfigError(f"{source}: every student loss weight is 0: nothing to train")
+    if cfg.loss.consistency_mask and (cfg.loss.cross_teaching <= 0 or not cfg.model.cost_volume):
+        raise ConfigError(
+            f"{source}: loss.consistency_mask needs a teacher (loss.cross_teaching > 0) and a cost volume"
+        )
     if cfg.loss.pose_prior_in_photometric and cfg.loss.pose_prior <= 0:
         raise ConfigError(
             f"{source}: loss.pose_prior_in_photometric needs loss.pose_prior > 0 (the prior is computed then)"

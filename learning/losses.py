@@ -22,6 +22,8 @@ __all__ = [
     "median_align",
     "relative_difference",
     "cross_teaching_loss",
+    "cost_volume_trust",
+    "masked_cross_teaching_loss",
     "self_teaching_loss",
     "smoothness_loss",
     "scale_band_loss",
@@ -134,6 +136,44 @@ def cross_teaching_loss(
     valid = _check_mask(mask, student_depth)
     teacher = median_align(teacher_depth.detach(), student_depth.detach(), valid).detach()
     return _masked_mean(relative_difference(student_depth, teacher), valid)
+
+
+def cost_volume_trust(
+    matching_depth: torch.Tensor,
+    teacher_depth: torch.Tensor,
+    student_depth: torch.Tensor,
+    seen: torch.Tensor,
+    sample_trusted: torch.Tensor,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """ManyDepth's consistency mask: where the cost volume can be trusted, ``B,1,H,W`` bool.
+
+    A pixel is trusted where its lowest-cost depth ``matching_depth`` and the single-frame teacher's depth
+    (median-aligned per image to the student's, as cross-teaching) are within a factor of 2 of each other,
+    some lookup frame sees it (``seen``), and its sample's cost volume is real (``sample_trusted`` ``B``:
+    not a static-camera or zeroed-cost-volume augmentation, a lookup frame exists). All depths ``B,1,H,W``.
+    """
+    valid = _check_mask(mask, student_depth)
+    teacher = median_align(teacher_depth.detach(), student_depth.detach(), valid)
+    m = matching_depth.detach().clamp(min=_EPS)
+    agree = ((m - teacher) / teacher < 1.0) & ((teacher - m) / m < 1.0)
+    return agree & seen.bool() & sample_trusted.bool().view(-1, 1, 1, 1) & valid.bool()
+
+
+def masked_cross_teaching_loss(
+    student_depth: torch.Tensor,
+    teacher_depth: torch.Tensor,
+    untrusted: torch.Tensor,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Cross-teaching where the cost volume is not trusted (ManyDepth's consistency loss, in the paper's
+    relative form): the sum of |D - D_hat| / (D + D_hat) over the ``untrusted`` pixels ``B,1,H,W``, divided by
+    the number of valid pixels, so the term shrinks as the cost volume earns trust."""
+    _check_depth("student_depth", student_depth)
+    valid = _check_mask(mask, student_depth)
+    teacher = median_align(teacher_depth.detach(), student_depth.detach(), valid).detach()
+    weight = (untrusted.bool() & valid.bool()).to(student_depth.dtype)
+    return (relative_difference(student_depth, teacher) * weight).sum() / valid.sum().clamp(min=1)
 
 
 def self_teaching_loss(

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from geometry.two_view import fitted_priors
@@ -20,10 +21,13 @@ from geometry.warp import warp_image
 from learning import defaults
 from learning.appearance import AppearanceSimulator
 from learning.batch import KEYPOINT_KEYS, MODEL_KEYS, POSE_PRIOR_KEYS, check_batch
+from learning.cost_volume import lowest_cost_depth
 from learning.depth_net import DepthNet, init_disparity_bias
 from learning.losses import (
     LossWeights,
+    cost_volume_trust,
     cross_teaching_loss,
+    masked_cross_teaching_loss,
     min_reprojection_loss,
     pose_fit_loss,
     pose_prior_loss,
@@ -71,10 +75,21 @@ class ModelSettings:
     # flow correspondences (geometry.two_view.fitted_priors); the pose-prior term then pulls the PoseNet
     # toward that pose, length included.
     prior_pose_in_photometric: bool = False
+    # ManyDepth's consistency mask: cross-teaching only where the cost volume is not trusted (its lowest-cost
+    # depth disagrees with the teacher's, or the sample is augmented), the photometric term only where it is.
+    consistency_mask: bool = False
 
     def __post_init__(self) -> None:
         if self.patch not in PATCH_MODES:
             raise ValueError(f"patch must be one of {PATCH_MODES}, got {self.patch!r}")
+
+
+def _at_keypoints(region: torch.Tensor, keypoints_xy: torch.Tensor) -> torch.Tensor:
+    """``region`` ``B,1,H,W`` (bool) at the nearest pixel of each keypoint ``B,N,2`` (x, y) -> ``B,N`` bool."""
+    B, _, H, W = region.shape
+    x = keypoints_xy[..., 0].round().long().clamp(0, W - 1)
+    y = keypoints_xy[..., 1].round().long().clamp(0, H - 1)
+    return region[:, 0].flatten(1).gather(1, y * W + x)
 
 
 class MultiFrameDepthModel(nn.Module):
@@ -206,10 +221,17 @@ class MultiFrameDepthModel(nn.Module):
         outputs: dict,
         poses: dict[int, torch.Tensor],
         src_from_tgt: torch.Tensor | None = None,
+        region: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Patch (learnable or fixed) or per-pixel photometric loss, averaged over the decoder scales, warping
-        with ``src_from_tgt`` ``B,S,4,4`` (default: :meth:`photometric_poses`)."""
+        with ``src_from_tgt`` ``B,S,4,4`` (default: :meth:`photometric_poses`), counted only inside
+        ``region`` ``B,1,H,W`` (bool; None = everywhere)."""
         images, K, mask = batch["images"], batch["K"], batch["mask"]
+        in_region = loss_mask = None
+        if region is not None:  # gates the target's pixels (keypoints) only, not where sources are sampled
+            loss_mask = mask * region.to(mask.dtype)
+            if self.settings.patch != "pixel":
+                in_region = _at_keypoints(region, batch["keypoints_xy"])
         target = images[:, 0]
         sources = images[:, batch["loss_sources"][0]]  # B,S,3,H,W
         if src_from_tgt is None:
@@ -232,7 +254,11 @@ class MultiFrameDepthModel(nn.Module):
                 )
                 losses.append(
                     min_reprojection_loss(
-                        target, torch.stack(warped, 1), torch.stack(valid, 1), mask, identity=sources
+                        target,
+                        torch.stack(warped, 1),
+                        torch.stack(valid, 1),
+                        mask if loss_mask is None else loss_mask,
+                        identity=sources,
                     )
                 )
                 continue
@@ -262,9 +288,24 @@ class MultiFrameDepthModel(nn.Module):
                         target, sources, depth, eye, K, *kp, image_mask=mask, projection=projection
                     )
             # keypoints that no source sees count nowhere (not as zero errors)
-            keep = (counted & (per_kp < identity_kp)).to(per_kp.dtype)
+            keep = counted & (per_kp < identity_kp)
+            keep = (keep & in_region if in_region is not None else keep).to(per_kp.dtype)
             losses.append((per_kp * keep).sum() / keep.sum().clamp(min=1.0))
         return torch.stack(losses).mean()
+
+    def cost_volume_trust(self, batch: dict, outputs: dict, teacher_depth: torch.Tensor) -> torch.Tensor:
+        """Where the cost volume of this batch is trusted, ``B,1,H,W`` bool (:func:`cost_volume_trust`)."""
+        cost = outputs["cost_volume"]
+        H, W = outputs["depth"].shape[-2:]
+        matching = lowest_cost_depth(cost, self.depth_net.cost_volume.depth_planes())
+        matching = F.interpolate(matching, size=(H, W), mode="nearest")
+        seen = F.interpolate((cost.abs().amax(1, keepdim=True) > 0).float(), size=(H, W), mode="nearest")
+        sample_trusted = (
+            ~batch["static"].bool() & ~batch["zero_cv"].bool() & batch["lookup_valid"].bool().any(1)
+        )
+        return cost_volume_trust(
+            matching, teacher_depth, outputs["depth"], seen > 0.5, sample_trusted, batch["mask"]
+        )
 
     def training_losses(
         self,
@@ -290,8 +331,18 @@ class MultiFrameDepthModel(nn.Module):
 
         photometric_poses, fitted, trusted = self.photometric_poses(batch, outputs, poses)
         terms = {}
+        teacher_depth = cv_trusted = None
+        if weights.cross_teaching > 0:
+            if teacher is None:
+                raise ValueError(
+                    "cross-teaching is on but no teacher was given (train the teacher stage first)"
+                )
+            with torch.no_grad():  # the frames the teacher was trained on: not colour-jittered
+                teacher_depth = teacher.predict_depth(batch["images"][:, 0])
+            if self.settings.consistency_mask:
+                cv_trusted = self.cost_volume_trust(batch, outputs, teacher_depth)
         if weights.patch > 0:
-            terms["patch"] = self.photometric_term(batch, outputs, poses, photometric_poses)
+            terms["patch"] = self.photometric_term(batch, outputs, poses, photometric_poses, cv_trusted)
         if weights.smoothness > 0:
             target = batch["images"][:, 0]
             scales = self.depth_net.scales  # averaged over the scales, as the photometric term (Monodepth2)
@@ -308,13 +359,12 @@ class MultiFrameDepthModel(nn.Module):
                     self.loss_source_poses(batch, poses), batch["pose_prior"], batch["pose_prior_valid"]
                 )
         if weights.cross_teaching > 0:
-            if teacher is None:
-                raise ValueError(
-                    "cross-teaching is on but no teacher was given (train the teacher stage first)"
+            if cv_trusted is None:
+                terms["cross_teaching"] = cross_teaching_loss(outputs["depth"], teacher_depth, mask)
+            else:
+                terms["cross_teaching"] = masked_cross_teaching_loss(
+                    outputs["depth"], teacher_depth, ~cv_trusted, mask
                 )
-            with torch.no_grad():  # the frames the teacher was trained on: not colour-jittered
-                teacher_depth = teacher.predict_depth(batch["images"][:, 0])
-            terms["cross_teaching"] = cross_teaching_loss(outputs["depth"], teacher_depth, mask)
         if weights.self_teaching > 0:
             target_sim, sources_sim, unoccluded = self.appearance(target_aug, sources)
             outputs_sim = self.depth_net(target_sim, sources_sim, src_from_tgt, K, src_valid, zero_cv)
@@ -322,6 +372,8 @@ class MultiFrameDepthModel(nn.Module):
                 outputs["depth"], outputs_sim["depth"], unoccluded * mask
             )
         total, log = total_loss(terms, weights)
+        if cv_trusted is not None:
+            log["cv_trusted"] = float(cv_trusted.float().mean())
         log["d_min"] = float(self.depth_net.cost_volume.depth_range.d_min)
         log["d_max"] = float(self.depth_net.cost_volume.depth_range.d_max)
         outputs["poses"] = poses

@@ -44,6 +44,7 @@ PAPER = {
         "scale_band_mm": [20.0, 80.0],
         "pose_prior": 0.0,  # not the paper's: off
         "pose_prior_in_photometric": False,
+        "consistency_mask": False,  # the paper's dense cross-teaching
     },
     "data": {
         "width": 320,  # input 320x256

@@ -7,7 +7,9 @@ from geometry.photometric import edge_aware_smoothness
 from learning.losses import (
     TERM_NAMES,
     LossWeights,
+    cost_volume_trust,
     cross_teaching_loss,
+    masked_cross_teaching_loss,
     median_align,
     min_reprojection_loss,
     pose_prior_loss,
@@ -95,6 +97,35 @@ def test_cross_teaching_mask_excludes_pixels():
 
 
 # ---------------------------------------------------------------- self-teaching
+
+
+def test_cost_volume_trust_by_hand():
+    """Trusted: the lowest-cost depth within a factor 2 of the teacher's (aligned to the student's scale),
+    a lookup frame sees the pixel, and the sample's cost volume is real."""
+    student = torch.full((2, 1, 1, 5), 20.0)
+    teacher = torch.full((2, 1, 1, 5), 200.0)  # ten times the student's scale: aligned to 20 first
+    matching = torch.tensor([20.0, 39.0, 41.0, 10.5, 9.5]).view(1, 1, 1, 5).repeat(2, 1, 1, 1)
+    seen = torch.ones(2, 1, 1, 5, dtype=torch.bool)
+    seen[0, 0, 0, 0] = False
+    trusted = cost_volume_trust(matching, teacher, student, seen, torch.tensor([True, False]))
+    assert trusted[0, 0, 0].tolist() == [False, True, False, True, False]
+    assert not trusted[1].any()  # an augmented sample: nothing trusted
+    mask = torch.ones(2, 1, 1, 5)
+    mask[0, 0, 0, 1] = 0
+    assert not cost_volume_trust(matching, teacher, student, seen, torch.tensor([True, True]), mask)[0, 0, 0, 1]
+
+
+def test_masked_cross_teaching_counts_untrusted_pixels_over_all_pixels():
+    torch.manual_seed(0)
+    student, teacher = torch.rand(2, 1, 4, 4) + 0.5, torch.rand(2, 1, 4, 4) + 0.5
+    everywhere = masked_cross_teaching_loss(student, teacher, torch.ones(2, 1, 4, 4, dtype=torch.bool))
+    assert everywhere == pytest.approx(cross_teaching_loss(student, teacher).item(), rel=1e-6)
+    assert masked_cross_teaching_loss(student, teacher, torch.zeros(2, 1, 4, 4, dtype=torch.bool)) == 0
+    half = torch.zeros(2, 1, 4, 4, dtype=torch.bool)
+    half[..., :2] = True
+    aligned = median_align(teacher, student)
+    by_hand = ((student - aligned).abs() / (student + aligned))[..., :2].sum() / 32
+    assert masked_cross_teaching_loss(student, teacher, half) == pytest.approx(by_hand.item(), rel=1e-6)
 
 
 def test_self_teaching_zero_on_identical_positive_otherwise():

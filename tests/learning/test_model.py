@@ -324,3 +324,28 @@ def test_the_patch_mean_leaves_out_keypoints_that_no_source_sees():
     keep = counted & (per < ident)
     assert keep.any()
     assert float(got.detach()) == pytest.approx(float(per[keep].mean()), rel=1e-5)
+    # inside a region (the consistency mask's trusted pixels) only the keypoints there count
+    region = torch.zeros(B, 1, H, W, dtype=torch.bool)
+    region[..., 72:] = True
+    inside = model.photometric_term(batch, outputs, {}, src_from_tgt=pose, region=region)
+    there = keep & (batch["keypoints_xy"][..., 0] >= 71.5)
+    assert there.any() and there.sum() < keep.sum()
+    assert float(inside.detach()) == pytest.approx(float(per[there].mean()), rel=1e-5)
+
+
+def test_consistency_mask_moves_cross_teaching_to_the_untrusted_pixels():
+    torch.manual_seed(0)
+    settings = dict(num_bins=8, d_min_init=5.0, d_max_init=80.0)
+    dense = MultiFrameDepthModel(ModelSettings(**settings))
+    masked = MultiFrameDepthModel(ModelSettings(**settings, consistency_mask=True))
+    masked.load_state_dict(dense.state_dict())
+    batch = _batch(static=(True, False))
+    weights = LossWeights(self_teaching=0.0, cross_teaching=0.5)
+    _, log_dense, _ = dense.eval().training_losses(batch, _Teacher(), weights)
+    _, log_masked, out = masked.eval().training_losses(batch, _Teacher(), weights)
+    # the static-camera sample is never trusted; the masked term is a part of the dense one
+    assert 0 <= log_masked["cv_trusted"] <= 0.5 and "cv_trusted" not in log_dense
+    assert log_masked["cross_teaching"] <= log_dense["cross_teaching"] + 1e-6
+    trusted = masked.cost_volume_trust(batch, out, _Teacher().predict_depth(batch["images"][:, 0]))
+    assert not trusted[0].any()
+    assert log_masked["cv_trusted"] == pytest.approx(float(trusted.float().mean()))
