@@ -19,7 +19,7 @@ from hybrid.errors import ConfigError
 from learning import defaults
 from learning.depth_net import COST_NORMALISATIONS, MATCHING_FEATURES
 from learning.losses import TERM_NAMES, LossWeights
-from learning.model import PATCH_MODES
+from learning.model import PATCH_MODES, RANGE_SOURCES
 from learning.teacher import POSE_SOURCES, TeacherLossWeights
 
 __all__ = [
@@ -52,6 +52,8 @@ class ModelConfig:
     min_depth: float = defaults.MIN_DEPTH  # mm: fixed disparity -> depth conversion range of the decoders
     max_depth: float = defaults.MAX_DEPTH
     range_momentum: float = defaults.RANGE_MOMENTUM  # EMA of the learned range
+    range_margin: float = 0.0  # each range update widens the depth extremes by this fraction (ManyDepth 0.1)
+    range_source: str = "student"  # whose depth the range follows: "student" (paper) or "teacher" (ManyDepth)
     pretrained_path: str = ""  # local torchvision ResNet-18 .pth ("" = random init; the paper used ImageNet)
     cost_volume: bool = True  # paper Table 3 "CV"
     matching: str = defaults.MATCHING  # the cost volume's features: "learned" (ManyDepth) or "gradients"
@@ -337,6 +339,12 @@ def make_config(
 def _validate(cfg: TrainConfig, source: str) -> None:
     if cfg.model.bin_spacing not in ("linear", "inverse"):
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
+    if cfg.model.range_source not in RANGE_SOURCES:
+        raise ConfigError(f"{source}: model.range_source must be one of {', '.join(RANGE_SOURCES)}")
+    if cfg.model.range_source == "teacher" and cfg.loss.cross_teaching <= 0:
+        raise ConfigError(f"{source}: model.range_source=teacher needs a teacher (loss.cross_teaching > 0)")
+    if not 0 <= cfg.model.range_margin < 1:
+        raise ConfigError(f"{source}: model.range_margin must be in [0, 1)")
     if cfg.model.matching not in MATCHING_FEATURES:
         raise ConfigError(f"{source}: model.matching must be one of {', '.join(MATCHING_FEATURES)}")
     if cfg.model.cost_normalisation not in COST_NORMALISATIONS:

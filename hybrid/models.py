@@ -91,6 +91,8 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             min_depth=m.min_depth,
             max_depth=m.max_depth,
             range_momentum=m.range_momentum,
+            range_margin=m.range_margin,
+            range_source=m.range_source,
             pretrained_path=m.pretrained_path,
             patch_stride=m.patch_stride,
             correlation_window=m.correlation_window,

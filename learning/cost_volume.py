@@ -358,14 +358,18 @@ class AdaptiveDepthRange(nn.Module):
 
     ``d_min``/``d_max`` are 0-dim float buffers, so they are saved and restored with ``state_dict``. Each
     :meth:`update` in training mode moves them by ``(1 - momentum)`` toward the batch mean of the per-image
-    minimum and maximum depth; in eval mode they are frozen.
+    minimum and maximum depth, widened by ``margin`` (times 1 - margin and 1 + margin); in eval mode they are
+    frozen.
     """
 
     d_min: torch.Tensor
     d_max: torch.Tensor
 
-    def __init__(self, d_min: float, d_max: float, momentum: float = 0.99) -> None:
+    def __init__(self, d_min: float, d_max: float, momentum: float = 0.99, margin: float = 0.0) -> None:
         super().__init__()
+        if not 0.0 <= margin < 1.0:
+            raise ValueError(f"margin must be in [0, 1), got {margin}")
+        self.margin = float(margin)
         if not 0.0 < float(d_min) < float(d_max):
             raise ValueError(f"need 0 < d_min < d_max, got {d_min}, {d_max}")
         if not 0.0 <= momentum <= 1.0:
@@ -401,6 +405,8 @@ class AdaptiveDepthRange(nn.Module):
         if not (torch.isfinite(batch_min) and torch.isfinite(batch_max)):
             logger.warning("AdaptiveDepthRange: non-finite depth in batch, range update skipped")
             return
+        # widened by the margin (ManyDepth: 0.1) so that the planes reach a little past the depth seen
+        batch_min, batch_max = batch_min * (1.0 - self.margin), batch_max * (1.0 + self.margin)
         self.d_min.mul_(self.momentum).add_((1.0 - self.momentum) * batch_min)
         self.d_max.mul_(self.momentum).add_((1.0 - self.momentum) * batch_max)
 
@@ -409,7 +415,10 @@ class AdaptiveDepthRange(nn.Module):
         return depth_bins(self.d_min, self.d_max, num_bins, spacing)[0]
 
     def extra_repr(self) -> str:
-        return f"d_min={float(self.d_min):.4g}, d_max={float(self.d_max):.4g}, momentum={self.momentum}"
+        return (
+            f"d_min={float(self.d_min):.4g}, d_max={float(self.d_max):.4g}, momentum={self.momentum}, "
+            f"margin={self.margin}"
+        )
 
 
 class CostVolume(nn.Module):
@@ -426,6 +435,7 @@ class CostVolume(nn.Module):
         spacing: str = "linear",
         chunk: int | None = None,
         momentum: float = 0.99,
+        range_margin: float = 0.0,
     ) -> None:
         super().__init__()
         if spacing not in _SPACINGS:
@@ -435,7 +445,7 @@ class CostVolume(nn.Module):
         self.num_bins = int(num_bins)
         self.spacing = spacing
         self.chunk = None if chunk is None else int(chunk)  # None: cache-sized steps (build_cost_volume)
-        self.depth_range = AdaptiveDepthRange(d_min, d_max, momentum)
+        self.depth_range = AdaptiveDepthRange(d_min, d_max, momentum, range_margin)
 
     def depth_planes(self) -> torch.Tensor:
         """Current plane depths ``D``."""

@@ -128,6 +128,7 @@ class DepthNet(nn.Module):
             encoder has the same input shape (and the same parameters) as the full model.
         scales: decoder output scales (subset of 0..3 that includes 0).
         range_momentum: EMA momentum of the learned range (``update_depth_range``).
+        range_margin: each update widens the batch's depth extremes by this fraction (ManyDepth: 0.1).
         matching: the features the cost volume compares: "learned" (the ResNet's 1/4 map, ManyDepth) or
             "gradients" (``geometry.photometric.gradient_features``: light-insensitive, fixed; the encoder
             still gets the learned features beside the cost volume).
@@ -152,6 +153,7 @@ class DepthNet(nn.Module):
         chunk: int | None = None,
         scales: tuple[int, ...] = (0, 1, 2, 3),
         range_momentum: float = defaults.RANGE_MOMENTUM,
+        range_margin: float = 0.0,
         matching: str = defaults.MATCHING,
         cost_aggregation: int = defaults.COST_AGGREGATION,
         cost_normalisation: str = defaults.COST_NORMALISATION,
@@ -183,7 +185,13 @@ class DepthNet(nn.Module):
             load_imagenet_weights(resnet, pretrained_path)
         self.feature_extractor = FeatureExtractor(resnet)
         self.cost_volume = CostVolume(
-            num_bins=num_bins, d_min=d_min, d_max=d_max, spacing=spacing, chunk=chunk, momentum=range_momentum
+            num_bins=num_bins,
+            d_min=d_min,
+            d_max=d_max,
+            spacing=spacing,
+            chunk=chunk,
+            momentum=range_momentum,
+            range_margin=range_margin,
         )
         ch = FeatureExtractor.num_ch
         self.reduce_conv = nn.Sequential(
@@ -196,6 +204,11 @@ class DepthNet(nn.Module):
         )
 
     # ------------------------------------------------------------------------------------------------------
+    @property
+    def match_channels(self) -> int:
+        """Channels of :meth:`match_features` (what a streaming cache keeps per frame)."""
+        return 2 if self.matching == "gradients" else self.feature_extractor.num_ch
+
     def match_features(self, images: torch.Tensor) -> torch.Tensor:
         """Matching features ``B,C,H/4,W/4`` of images ``B,3,H,W`` in [0, 1] (what a streaming cache keeps):
         the learned 64-channel map, or the 2 gradient channels with ``matching="gradients"``."""
@@ -226,10 +239,11 @@ class DepthNet(nn.Module):
         if source_features is not None and (
             source_features.ndim != 5
             or source_features.shape[0] != B
-            or source_features.shape[2:] != (64, h, w)
+            or source_features.shape[2:] != (self.match_channels, h, w)
         ):
+            c = self.match_channels
             raise ValueError(
-                f"source_features must be B,V,64,H/4,W/4 = {B},V,64,{h},{w}, got {tuple(source_features.shape)}"
+                f"source_features must be B,V,{c},H/4,W/4 = {B},V,{c},{h},{w}, got {tuple(source_features.shape)}"
             )
         lookup = sources if sources is not None else source_features
         if self.use_cost_volume and lookup is not None:
@@ -264,7 +278,7 @@ class DepthNet(nn.Module):
             src_from_tgt: ``B,V,4,4`` target camera -> source camera; K: ``B,3,3`` in pixels at H,W.
             src_valid: ``B,V`` bool, which lookup frames exist per sample (None: all).
             zero_cost_volume: ``B`` bool; True zeroes that sample's cost volume (ManyDepth's augmentation).
-            source_features: precomputed ``match_features`` of the sources ``B,V,64,H/4,W/4`` (a cache) instead
+            source_features: precomputed ``match_features`` of the sources ``B,V,C,H/4,W/4`` (a cache) instead
                 of ``sources``.
         Returns: dict with ``("disp", s)`` ``B,1,H/2^s,W/2^s``, ``("depth", s)`` ``B,1,H,W`` (mm, upsampled),
             ``"depth"`` (= ``("depth", 0)``), ``"penultimate"`` ``B,16,H,W``, ``"cost_volume"`` ``B,D,H/4,W/4``

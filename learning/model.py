@@ -28,6 +28,7 @@ from learning.losses import (
     cost_volume_trust,
     cross_teaching_loss,
     masked_cross_teaching_loss,
+    median_align,
     min_reprojection_loss,
     pose_fit_loss,
     pose_prior_loss,
@@ -43,6 +44,7 @@ __all__ = ["PATCH_MODES", "ModelSettings", "MultiFrameDepthModel"]
 
 
 PATCH_MODES = ("pixel", "fixed", "learnable")
+RANGE_SOURCES = ("student", "teacher")
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,10 @@ class ModelSettings:
     min_depth: float = defaults.MIN_DEPTH
     max_depth: float = defaults.MAX_DEPTH
     range_momentum: float = defaults.RANGE_MOMENTUM
+    range_margin: float = 0.0  # the learned range widened by this fraction per update (ManyDepth: 0.1)
+    # whose depth the range follows: "student" (the paper) or "teacher" (ManyDepth: the single-frame network's,
+    # median-aligned per image to the student's scale)
+    range_source: str = "student"
     pretrained_path: str = ""
     patch_stride: int = defaults.PATCH_STRIDE
     correlation_window: int = defaults.CORRELATION_WINDOW
@@ -82,6 +88,8 @@ class ModelSettings:
     def __post_init__(self) -> None:
         if self.patch not in PATCH_MODES:
             raise ValueError(f"patch must be one of {PATCH_MODES}, got {self.patch!r}")
+        if self.range_source not in RANGE_SOURCES:
+            raise ValueError(f"range_source must be one of {RANGE_SOURCES}, got {self.range_source!r}")
 
 
 def _at_keypoints(region: torch.Tensor, keypoints_xy: torch.Tensor) -> torch.Tensor:
@@ -111,6 +119,7 @@ class MultiFrameDepthModel(nn.Module):
             use_cost_volume=s.cost_volume,
             chunk=s.cost_volume_chunk,
             range_momentum=s.range_momentum,
+            range_margin=s.range_margin,
             matching=s.matching,
             cost_aggregation=s.cost_aggregation,
             cost_normalisation=s.cost_normalisation,
@@ -326,9 +335,6 @@ class MultiFrameDepthModel(nn.Module):
         poses = self.predict_poses(images_aug, batch["offsets"])
         sources, src_from_tgt, src_valid, zero_cv = self.cost_volume_inputs(batch, images_aug, poses)
         outputs = self.depth_net(target_aug, sources, src_from_tgt, K, src_valid, zero_cv)
-        if update_range and self.training:
-            self.depth_net.update_depth_range(outputs["depth"], mask)
-
         photometric_poses, fitted, trusted = self.photometric_poses(batch, outputs, poses)
         terms = {}
         teacher_depth = cv_trusted = None
@@ -341,6 +347,13 @@ class MultiFrameDepthModel(nn.Module):
                 teacher_depth = teacher.predict_depth(batch["images"][:, 0])
             if self.settings.consistency_mask:
                 cv_trusted = self.cost_volume_trust(batch, outputs, teacher_depth)
+        if update_range and self.training:  # after the trust, which compares with this step's planes
+            range_depth = outputs["depth"]
+            if self.settings.range_source == "teacher":
+                if teacher_depth is None:
+                    raise ValueError("range_source 'teacher' needs the teacher (cross-teaching on)")
+                range_depth = median_align(teacher_depth, outputs["depth"].detach(), mask)
+            self.depth_net.update_depth_range(range_depth, mask)
         if weights.patch > 0:
             terms["patch"] = self.photometric_term(batch, outputs, poses, photometric_poses, cv_trusted)
         if weights.smoothness > 0:

@@ -22,6 +22,8 @@ PAPER = {
         "min_depth": 0.5,
         "max_depth": 300.0,
         "range_momentum": 0.99,  # Sec. 3.2
+        "range_margin": 0.0,  # the range follows the student's own depth extremes
+        "range_source": "student",
         "pretrained_path": "",  # the paper used ImageNet weights; none can be downloaded here (README)
         "cost_volume": True,
         "matching": "learned",  # ManyDepth's learned features

@@ -382,3 +382,12 @@ def test_bad_shapes_raise_value_error(change):
         kwargs["chunk"] = 0
     with pytest.raises(ValueError):
         build_cost_volume(tgt, src, poses, K, planes, **kwargs)
+
+
+def test_depth_range_margin_widens_each_update_by_hand():
+    rng = AdaptiveDepthRange(10.0, 100.0, momentum=0.0, margin=0.1)  # momentum 0: the batch alone
+    depth = torch.tensor([20.0, 50.0]).view(1, 1, 1, 2)
+    rng.update(depth)
+    assert float(rng.d_min) == pytest.approx(18.0) and float(rng.d_max) == pytest.approx(55.0)
+    with pytest.raises(ValueError, match="margin"):
+        AdaptiveDepthRange(10.0, 100.0, margin=1.0)

@@ -223,7 +223,12 @@ def test_zero_cost_volume_and_no_cost_volume_ablation(net):
     assert not torch.allclose(out_ablated["depth"][1], out["depth"][1], atol=1e-5)
 
 
-def test_source_feature_cache_gives_the_same_output(net):
+@pytest.mark.parametrize("matching", ["learned", "gradients"])
+def test_source_feature_cache_gives_the_same_output(net, matching):
+    if matching == "gradients":
+        plain = net
+        net = DepthNet(matching="gradients", cost_aggregation=3, cost_normalisation="standardise")
+        net.load_state_dict(plain.state_dict())
     net.eval()
     target, sources, poses, K = _inputs(2, 64, 64, seed=4)
     valid = torch.tensor([[True, True], [True, False]])

@@ -112,7 +112,9 @@ def test_cost_volume_trust_by_hand():
     assert not trusted[1].any()  # an augmented sample: nothing trusted
     mask = torch.ones(2, 1, 1, 5)
     mask[0, 0, 0, 1] = 0
-    assert not cost_volume_trust(matching, teacher, student, seen, torch.tensor([True, True]), mask)[0, 0, 0, 1]
+    assert not cost_volume_trust(matching, teacher, student, seen, torch.tensor([True, True]), mask)[
+        0, 0, 0, 1
+    ]
 
 
 def test_masked_cross_teaching_counts_untrusted_pixels_over_all_pixels():

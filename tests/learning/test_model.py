@@ -5,7 +5,7 @@ import torch
 
 from geometry.keypoints import select_keypoints
 from learning.inference import StreamingDepth, predict_batch
-from learning.losses import LossWeights
+from learning.losses import LossWeights, median_align
 from learning.model import ModelSettings, MultiFrameDepthModel
 from learning.patchmatch import patch_photometric_loss
 
@@ -349,3 +349,25 @@ def test_consistency_mask_moves_cross_teaching_to_the_untrusted_pixels():
     trusted = masked.cost_volume_trust(batch, out, _Teacher().predict_depth(batch["images"][:, 0]))
     assert not trusted[0].any()
     assert log_masked["cv_trusted"] == pytest.approx(float(trusted.float().mean()))
+
+
+def test_the_range_can_follow_the_teachers_depth_in_the_students_scale():
+    """ManyDepth's range: the single-frame network's depth extremes (median-aligned to the student), widened."""
+    torch.manual_seed(0)
+    settings = dict(num_bins=8, range_momentum=0.0, range_margin=0.1, range_source="teacher")
+    model = MultiFrameDepthModel(ModelSettings(**settings)).train()
+    batch = _batch(static=(False, False))
+    weights = LossWeights(self_teaching=0.0, cross_teaching=0.5)
+    _, _, out = model.training_losses(batch, _Teacher(), weights)
+    teacher = _Teacher().predict_depth(batch["images"][:, 0])
+    aligned = median_align(teacher, out["depth"].detach())
+    lo = aligned.flatten(1).amin(1).mean() * 0.9
+    hi = aligned.flatten(1).amax(1).mean() * 1.1
+    r = model.depth_net.cost_volume.depth_range
+    assert float(r.d_min) == pytest.approx(float(lo), rel=1e-5) and float(r.d_max) == pytest.approx(
+        float(hi), rel=1e-5
+    )
+    # the teacher's spread (60 / 10), not the untrained student's nearly constant depth
+    assert float(r.d_max) / float(r.d_min) > 6.0
+    with pytest.raises(ValueError, match="range_source"):
+        ModelSettings(range_source="colmap")
