@@ -59,6 +59,7 @@ class ModelConfig:
     matching: str = defaults.MATCHING  # the cost volume's features: "learned" (ManyDepth) or "gradients"
     cost_aggregation: int = defaults.COST_AGGREGATION  # odd window averaging the cost volume (1 = none)
     cost_normalisation: str = defaults.COST_NORMALISATION  # "none" (ManyDepth) or "standardise" (per pixel)
+    matching_stride: int = defaults.MATCHING_STRIDE  # 4 (ManyDepth) or 2: match at 1/2 (gradients only)
     patch: str = "learnable"  # photometric term: "learnable" (LPM), "fixed" (PM, 3x3 stride 2), "pixel"
     num_keypoints: int = 1024  # DSO keypoints per image for the patch loss
     patch_stride: int = defaults.PATCH_STRIDE  # fixed 3x3 pattern stride
@@ -117,6 +118,7 @@ class OptimConfig:
     lr_step_epochs: int = 10  # lr x lr_gamma after this many epochs
     lr_gamma: float = 0.1
     grad_clip: float = 0.0
+    freeze_pose_range_step: int = 0  # student: PoseNet and plane range frozen from here (0: never; ManyDepth 75%)
 
 
 @dataclass
@@ -351,6 +353,10 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise ConfigError(
             f"{source}: model.cost_normalisation must be one of {', '.join(COST_NORMALISATIONS)}"
         )
+    if cfg.model.matching_stride not in (2, 4):
+        raise ConfigError(f"{source}: model.matching_stride must be 2 or 4")
+    if cfg.model.matching_stride == 2 and cfg.model.matching != "gradients":
+        raise ConfigError(f"{source}: model.matching_stride=2 needs model.matching=gradients")
     if cfg.model.cost_aggregation < 1 or cfg.model.cost_aggregation % 2 == 0:
         raise ConfigError(f"{source}: model.cost_aggregation must be an odd window >= 1")
     if cfg.model.patch not in PATCH_MODES:

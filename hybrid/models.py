@@ -102,6 +102,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             matching=m.matching,
             cost_aggregation=m.cost_aggregation,
             cost_normalisation=m.cost_normalisation,
+            matching_stride=m.matching_stride,
             patch=m.patch,
             scale_band_mm=tuple(cfg.loss.scale_band_mm),
             prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,

@@ -14,4 +14,5 @@ PATCH_STRIDE = 2  # the fixed 3x3 pattern's stride (P2Net)
 CORRELATION_WINDOW = 9  # self-correlation window of the offset generator
 MATCHING = "learned"  # the cost volume's features: "learned" (ManyDepth) or "gradients" (light-insensitive)
 COST_AGGREGATION = 1  # window (feature pixels) the cost volume is averaged over before the encoder; 1 = none
+MATCHING_STRIDE = 4  # the cost volume's resolution: 1/4 (ManyDepth) or 1/2 (gradient features only)
 COST_NORMALISATION = "none"  # "none" (ManyDepth) or "standardise" (per pixel over the planes)

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 MATCHING_FEATURES = ("learned", "gradients")
 COST_NORMALISATIONS = ("none", "standardise")
-MATCHING_STRIDE = 4  # the matching features (and the cost volume) are at 1/4 of the input resolution
+MATCHING_STRIDE = defaults.MATCHING_STRIDE  # the encoder joins the cost volume at 1/4 of the input resolution
 _SIZE_MULTIPLE = 32  # five stride-2 stages; the decoder's x2 upsampling must land on the skip sizes
 
 
@@ -132,6 +132,8 @@ class DepthNet(nn.Module):
         matching: the features the cost volume compares: "learned" (the ResNet's 1/4 map, ManyDepth) or
             "gradients" (``geometry.photometric.gradient_features``: light-insensitive, fixed; the encoder
             still gets the learned features beside the cost volume).
+        matching_stride: 4 (ManyDepth: the cost volume at 1/4) or 2 (gradient features only): match at 1/2,
+            twice the parallax in matching pixels, then average the costs down to the encoder's 1/4.
         cost_aggregation: each plane's cost averaged over this odd window of feature pixels before the encoder
             sees it (1 = none, ManyDepth); a per-pixel cost of few channels is mostly noise
             (``experiments/cost_volume_information.py``).
@@ -157,8 +159,14 @@ class DepthNet(nn.Module):
         matching: str = defaults.MATCHING,
         cost_aggregation: int = defaults.COST_AGGREGATION,
         cost_normalisation: str = defaults.COST_NORMALISATION,
+        matching_stride: int = MATCHING_STRIDE,
     ):
         super().__init__()
+        if matching_stride not in (2, MATCHING_STRIDE):
+            raise ValueError(f"matching_stride must be 2 or {MATCHING_STRIDE}, got {matching_stride}")
+        if matching_stride != MATCHING_STRIDE and matching != "gradients":
+            raise ValueError("matching_stride 2 needs matching='gradients' (the learned features are at 1/4)")
+        self.matching_stride = int(matching_stride)
         if cost_normalisation not in COST_NORMALISATIONS:
             raise ValueError(
                 f"cost_normalisation must be one of {COST_NORMALISATIONS}, got {cost_normalisation!r}"
@@ -210,10 +218,11 @@ class DepthNet(nn.Module):
         return 2 if self.matching == "gradients" else self.feature_extractor.num_ch
 
     def match_features(self, images: torch.Tensor) -> torch.Tensor:
-        """Matching features ``B,C,H/4,W/4`` of images ``B,3,H,W`` in [0, 1] (what a streaming cache keeps):
-        the learned 64-channel map, or the 2 gradient channels with ``matching="gradients"``."""
+        """Matching features ``B,C,H/s,W/s`` (s = ``matching_stride``) of images ``B,3,H,W`` in [0, 1] (what a
+        streaming cache keeps): the learned 64-channel map, or the 2 gradient channels with
+        ``matching="gradients"``."""
         if self.matching == "gradients":
-            return gradient_features(images, MATCHING_STRIDE)
+            return gradient_features(images, self.matching_stride)
         return self.feature_extractor(images)[1]
 
     @torch.no_grad()
@@ -235,7 +244,7 @@ class DepthNet(nn.Module):
             sources.ndim != 5 or sources.shape[0] != B or sources.shape[2:] != (3, H, W)
         ):
             raise ValueError(f"sources must be B,V,3,H,W = {B},V,3,{H},{W}, got {tuple(sources.shape)}")
-        h, w = H // MATCHING_STRIDE, W // MATCHING_STRIDE
+        h, w = H // self.matching_stride, W // self.matching_stride
         if source_features is not None and (
             source_features.ndim != 5
             or source_features.shape[0] != B
@@ -243,7 +252,8 @@ class DepthNet(nn.Module):
         ):
             c = self.match_channels
             raise ValueError(
-                f"source_features must be B,V,{c},H/4,W/4 = {B},V,{c},{h},{w}, got {tuple(source_features.shape)}"
+                f"source_features must be B,V,{c},H/{self.matching_stride},W/{self.matching_stride} = "
+                f"{B},V,{c},{h},{w}, got {tuple(source_features.shape)}"
             )
         lookup = sources if sources is not None else source_features
         if self.use_cost_volume and lookup is not None:
@@ -278,8 +288,8 @@ class DepthNet(nn.Module):
             src_from_tgt: ``B,V,4,4`` target camera -> source camera; K: ``B,3,3`` in pixels at H,W.
             src_valid: ``B,V`` bool, which lookup frames exist per sample (None: all).
             zero_cost_volume: ``B`` bool; True zeroes that sample's cost volume (ManyDepth's augmentation).
-            source_features: precomputed ``match_features`` of the sources ``B,V,C,H/4,W/4`` (a cache) instead
-                of ``sources``.
+            source_features: precomputed ``match_features`` of the sources ``B,V,C,H/s,W/s`` (s =
+                ``matching_stride``; a cache) instead of ``sources``.
         Returns: dict with ``("disp", s)`` ``B,1,H/2^s,W/2^s``, ``("depth", s)`` ``B,1,H,W`` (mm, upsampled),
             ``"depth"`` (= ``("depth", 0)``), ``"penultimate"`` ``B,16,H,W``, ``"cost_volume"`` ``B,D,H/4,W/4``
             (as fed to the encoder, after zeroing) and ``"features"`` (the 5 target encoder maps; the 1/4 one is
@@ -288,7 +298,9 @@ class DepthNet(nn.Module):
         self._check_inputs(target, sources, source_features, src_from_tgt, K, src_valid, zero_cost_volume)
         B, _, H, W = target.shape
         half, tgt_feat = self.feature_extractor(target)
-        tgt_match = gradient_features(target, MATCHING_STRIDE) if self.matching == "gradients" else tgt_feat
+        tgt_match = (
+            gradient_features(target, self.matching_stride) if self.matching == "gradients" else tgt_feat
+        )
         lookup_given = sources is not None or source_features is not None
         if self.use_cost_volume and lookup_given:
             if source_features is None:
@@ -297,11 +309,15 @@ class DepthNet(nn.Module):
                 with torch.no_grad():
                     source_features = self.match_features(sources.flatten(0, 1)).unflatten(0, (B, V))
             cost = self.cost_volume(
-                tgt_match, source_features, src_from_tgt, feature_intrinsics(K), src_valid
+                tgt_match, source_features, src_from_tgt, feature_intrinsics(K, self.matching_stride), src_valid
             )
-            if self.cost_aggregation > 1:
-                k = self.cost_aggregation
-                cost = F.avg_pool2d(cost, k, stride=1, padding=k // 2, count_include_pad=False)
+            # Aggregation (and, matching at 1/2, the step down to the encoder's 1/4) as one centred average:
+            # output pixel i covers matching pixels r*i +- k//2, i.e. input pixel 4*i, as the 1/4 features.
+            k, r = self.cost_aggregation, MATCHING_STRIDE // self.matching_stride
+            if r > 1 and k < r + 1:
+                k = r + 1
+            if k > 1 or r > 1:
+                cost = F.avg_pool2d(cost, k, stride=r, padding=k // 2, count_include_pad=False)
             if self.cost_normalisation == "standardise":
                 cost = standardise_cost(cost)
         else:

@@ -174,7 +174,7 @@ class StreamingDepth:
 
     - a frame step k: frames t - k, t - 2k, ... (1: the previous frames, as the paper); before they exist,
       those that do, else the earliest cached frame;
-    - ``"parallax"``: of the last ``buffer`` frames, the newest whose plane sweep moves a pixel's match by at
+    - ``"parallax"``: of the last ``buffer`` frames (default: 8, or V - 1 if more), the newest whose plane sweep moves a pixel's match by at
       least ``min_sweep_px`` feature pixels between the near and far planes of the learned depth range
       (:func:`geometry.camera.sweep_span` with the chained poses), as keyframe-based SLAM picks frames by
       baseline; where fewer reach it, those with the widest sweep. Pauses then do not starve the cost volume.
@@ -191,11 +191,12 @@ class StreamingDepth:
         num_sources: int = 2,
         lookup: int | str = 1,
         min_sweep_px: float = MIN_SWEEP_PX,
-        buffer: int = LOOKUP_BUFFER,
+        buffer: int | None = None,
     ):
         if num_sources < 0:
             raise ValueError(f"num_sources must be >= 0, got {num_sources}")
         self.lookup = parse_lookup(lookup)
+        buffer = max(LOOKUP_BUFFER, num_sources) if buffer is None else buffer
         if self.lookup == LOOKUP_PARALLAX and buffer < num_sources:
             raise ValueError(f"buffer ({buffer}) must hold at least num_sources ({num_sources}) frames")
         self.model = model
@@ -209,11 +210,11 @@ class StreamingDepth:
         self.count = 0
 
     def _spans(self, world_from_cam: torch.Tensor) -> torch.Tensor:
-        """Sweep span (feature pixels) of every cached frame as a lookup frame of the current one."""
+        """Sweep span (matching-feature pixels) of every cached frame as a lookup frame of the current one."""
         feats = self.cache[0][0]
         r = self.model.depth_net.cost_volume.depth_range
         src_from_tgt = torch.cat([inverse_se3(c[1]) @ world_from_cam for c in self.cache])
-        K_feat = feature_intrinsics(self.K)[0]
+        K_feat = feature_intrinsics(self.K, self.model.depth_net.matching_stride)[0]
         return sweep_span(K_feat, src_from_tgt, float(r.d_min), float(r.d_max), feats.shape[-2:], 2)
 
     def _sources(self, world_from_cam: torch.Tensor) -> tuple[list, list[int], list[float]]:

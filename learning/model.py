@@ -74,6 +74,7 @@ class ModelSettings:
     matching: str = defaults.MATCHING
     cost_aggregation: int = defaults.COST_AGGREGATION
     cost_normalisation: str = defaults.COST_NORMALISATION
+    matching_stride: int = defaults.MATCHING_STRIDE
     patch: str = "learnable"
     scale_band_mm: tuple[float, float] = (20.0, 80.0)  # where the gauge term lets the depth scale roam
     # The photometric term warps with the classical two-view pose where the batch's prior is trusted: its
@@ -123,6 +124,7 @@ class MultiFrameDepthModel(nn.Module):
             matching=s.matching,
             cost_aggregation=s.cost_aggregation,
             cost_normalisation=s.cost_normalisation,
+            matching_stride=s.matching_stride,
         )
         self.pose_net = PoseNet(pretrained_path=pretrained, translation_scale=s.translation_scale)
         self.patchmatch = (
@@ -133,12 +135,28 @@ class MultiFrameDepthModel(nn.Module):
             else None
         )
         self.appearance = AppearanceSimulator()
+        self.range_frozen = False  # freeze_pose_and_range(): the plane range stops following the depth
         # Start the decoder at a plausible depth (geometric mean of the initial cost-volume range) instead of
         # sigmoid(0), which is about 2 * min_depth: otherwise the first EMA updates drag the learned range
         # far below the scene before the network has learned anything.
         init_disparity_bias(
             self.depth_net.decoder, (s.d_min_init * s.d_max_init) ** 0.5, s.min_depth, s.max_depth
         )
+
+    def freeze_pose_and_range(self) -> None:
+        """ManyDepth's late-training freeze: the PoseNet stops learning (its parameters leave autograd, so the
+        optimiser skips them) and the learned plane range stops moving; the cost volume's geometry is then
+        fixed while the depth network finishes learning to read it."""
+        for p in self.pose_net.parameters():
+            p.requires_grad_(False)
+        self.range_frozen = True
+        self.pose_net.eval()  # its batch-norm statistics stay too
+
+    def train(self, mode: bool = True) -> MultiFrameDepthModel:
+        super().train(mode)
+        if self.range_frozen:
+            self.pose_net.eval()
+        return self
 
     def timed_parts(self) -> dict[str, nn.Module]:
         """The parts whose forward time inference reports (``learning.inference``); the rest of the forward
@@ -347,7 +365,7 @@ class MultiFrameDepthModel(nn.Module):
                 teacher_depth = teacher.predict_depth(batch["images"][:, 0])
             if self.settings.consistency_mask:
                 cv_trusted = self.cost_volume_trust(batch, outputs, teacher_depth)
-        if update_range and self.training:  # after the trust, which compares with this step's planes
+        if update_range and self.training and not self.range_frozen:  # after the trust, which compares with this step's planes
             range_depth = outputs["depth"]
             if self.settings.range_source == "teacher":
                 if teacher_depth is None:

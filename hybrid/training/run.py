@@ -214,6 +214,11 @@ def run_training(opts: TrainOptions) -> dict:
     if opts.stage in ("student", "all"):
         if teacher is None and (cfg.loss.cross_teaching > 0 or cfg.model.pose_init == "teacher"):
             path = Path(opts.teacher) if opts.teacher else run_dir / "checkpoints" / "teacher.pt"
+            if not opts.teacher and not path.is_file():
+                raise TrainingError(
+                    f"{path}: this run has no teacher of its own; pass --teacher CKPT (on --resume, the one "
+                    "the run was started with)"
+                )
             teacher = load_teacher(path, cfg, device)
         final = train_student(loop, cfg, opts.resume, teacher)
     else:

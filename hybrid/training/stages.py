@@ -131,6 +131,15 @@ def train_student(
         r = model.depth_net.cost_volume.depth_range
         return {"model": model.state_dict(), "depth_range": [float(r.d_min), float(r.d_max)]}
 
+    freeze_at = cfg.optim.freeze_pose_range_step
+
+    def freeze_late(step: int) -> None:
+        if freeze_at > 0 and step >= freeze_at and not model.range_frozen:
+            model.freeze_pose_and_range()
+            logger.info("step %d: PoseNet and plane range frozen", step)
+
+    freeze_late(int(ckpt["step"]) if ckpt is not None else 0)  # a run resumed past the freeze
+
     loop.run(
         "student",
         step_module,
@@ -141,5 +150,6 @@ def train_student(
         payload,
         ckpt,
         stage="student",
+        on_step=freeze_late,
     )
     return model

@@ -29,6 +29,7 @@ PAPER = {
         "matching": "learned",  # ManyDepth's learned features
         "cost_aggregation": 1,
         "cost_normalisation": "none",
+        "matching_stride": 4,
         "patch": "learnable",
         "num_keypoints": 1024,
         "patch_stride": 2,
@@ -69,6 +70,7 @@ PAPER = {
         "lr_step_epochs": 10,
         "lr_gamma": 0.1,
         "grad_clip": 0.0,
+        "freeze_pose_range_step": 0,
     },
     "teacher": {  # AF-SfMLearner's own schedule and weights
         "flow_epochs": 10,

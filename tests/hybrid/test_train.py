@@ -122,7 +122,7 @@ def test_bad_inputs_fail_clearly(tmp_path, capsys):
                 "--set",
                 "model.pose_init=teacher",
             ],
-            "teacher.pt",
+            "pass --teacher CKPT",
         ),
     ]
     for extra, message in cases:
@@ -308,3 +308,20 @@ def test_static_camera_and_zeroed_cost_volume_each_take_a_quarter_of_the_samples
             n += 1
     assert n == 1000 and both == 0
     assert abs(static / n - 0.25) < 0.035 and abs(zero / n - 0.25) < 0.035, (static / n, zero / n)  # was 0.19
+
+
+def test_the_student_freezes_its_pose_net_and_range_at_the_configured_step(tmp_path):
+    out = tmp_path / "run"
+    common = ["--preset", "smoke", "--data", "synthetic", "--stage", "student", "--out", str(out)]
+    overrides = ["loss.cross_teaching=0", "model.pose_init=random", "optim.freeze_pose_range_step=4", "keep_last=2"]
+    assert main([*common, *[a for o in overrides for a in ("--set", o)]]) == 0
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    d_min = {r["step"]: r["d_min"] for r in rows if r["stage"].startswith("student")}
+    assert len({d_min[s] for s in range(1, 5)}) == 4  # the range moves until the freeze
+    assert len({d_min[s] for s in range(5, 11)}) == 1  # then it stays
+    final = load_checkpoint(out / "checkpoints" / "student.pt", kind="student")["model"]
+    snap = load_checkpoint(out / "checkpoints" / "student-step0000005.pt", kind="student")["model"]
+    pose = [k for k in final if k.startswith("pose_net.")]
+    depth = [k for k in final if k.startswith("depth_net.") and final[k].is_floating_point()]
+    assert pose and all(torch.equal(final[k], snap[k]) for k in pose)
+    assert any(not torch.equal(final[k], snap[k]) for k in depth)

@@ -114,10 +114,16 @@ def test_depth_inside_fixed_range_not_learned_range():
 
 
 @pytest.mark.parametrize(
-    "matching, aggregation, normalisation",
-    [("learned", 1, "none"), ("gradients", 1, "none"), ("gradients", 3, "standardise")],
+    "matching, aggregation, normalisation, stride",
+    [
+        ("learned", 1, "none", 4),
+        ("gradients", 1, "none", 4),
+        ("gradients", 3, "standardise", 4),
+        ("gradients", 1, "none", 2),
+        ("gradients", 5, "standardise", 2),
+    ],
 )
-def test_cost_volume_matches_a_known_shift(matching, aggregation, normalisation):
+def test_cost_volume_matches_a_known_shift(matching, aggregation, normalisation, stride):
     """A textured fronto-parallel plane seen after a sideways move: the cheapest plane is the true depth,
     with either kind of matching features, aggregated and standardised or not.
 
@@ -131,6 +137,7 @@ def test_cost_volume_matches_a_known_shift(matching, aggregation, normalisation)
         matching=matching,
         cost_aggregation=aggregation,
         cost_normalisation=normalisation,
+        matching_stride=stride,
     ).eval()
     texture = F.interpolate(torch.rand(1, 3, 32, 36), scale_factor=4, mode="bilinear", align_corners=False)
     target, source = texture[..., 16:144], texture[..., 0:128]  # source(x + 16) = target(x)
@@ -138,11 +145,12 @@ def test_cost_volume_matches_a_known_shift(matching, aggregation, normalisation)
     poses = _translation(1, 1, 8.0)
     with torch.no_grad():
         out = net(target, source.unsqueeze(1), poses, K)
+    assert out["cost_volume"].shape[-2:] == (32, 32)  # the encoder's 1/4, whatever the matching stride
     depth = lowest_cost_depth(out["cost_volume"], net.cost_volume.depth_planes())[0, 0]
     interior = depth[4:-4, 8:-4]  # the left columns of the target are out of the source's view
     assert abs(interior.median().item() - 32.0) < 2.0
     assert ((interior - 32.0).abs() < 4.0).float().mean() > 0.8
-    if aggregation > 1 or normalisation != "none":
+    if aggregation > 1 or normalisation != "none" or stride != 4:
         return
     # Same cost volume as calling the module directly on the 1/4 features with K / 4.
     with torch.no_grad():
@@ -179,6 +187,31 @@ def test_cost_aggregation_and_standardisation_transform_the_raw_cost_volume():
         DepthNet(cost_aggregation=4)
     with pytest.raises(ValueError, match="matching"):
         DepthNet(matching="sift")
+
+
+def test_matching_at_half_resolution_averages_the_finer_cost_volume_down_to_a_quarter():
+    """matching_stride=2: the plane sweep runs on 1/2 gradient features with K / 2, then one centred average
+    (the aggregation window, at least 3) steps the costs down to the encoder's 1/4 grid."""
+    torch.manual_seed(0)
+    target, sources, poses, K = _inputs(1, 64, 64, seed=3)
+    for window in (1, 5):
+        net = DepthNet(num_bins=8, matching="gradients", matching_stride=2, cost_aggregation=window).eval()
+        with torch.no_grad():
+            cost = net(target, sources, poses, K)["cost_volume"]
+            fine = net.cost_volume(
+                net.match_features(target),
+                net.match_features(sources.flatten(0, 1)).unflatten(0, sources.shape[:2]),
+                poses,
+                feature_intrinsics(K, 2),
+            )
+        assert fine.shape[-2:] == (32, 32) and cost.shape[-2:] == (16, 16)
+        k = max(window, 3)
+        assert torch.allclose(cost, F.avg_pool2d(fine, k, 2, k // 2, count_include_pad=False), atol=1e-6)
+        assert net.match_features(target).shape[-2:] == (32, 32)
+    with pytest.raises(ValueError, match="gradients"):
+        DepthNet(matching_stride=2)
+    with pytest.raises(ValueError, match="matching_stride"):
+        DepthNet(matching="gradients", matching_stride=8)
 
 
 def test_feature_intrinsics_divides_by_stride():

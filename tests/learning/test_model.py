@@ -155,6 +155,30 @@ def test_training_step_updates_learned_range_only_in_train_mode():
     assert (float(r.d_min), float(r.d_max)) == after
 
 
+def test_freezing_late_keeps_the_pose_net_and_the_range_while_the_depth_net_learns():
+    torch.manual_seed(0)
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).train()
+    optim = torch.optim.Adam(model.parameters(), lr=1e-3)
+    r = model.depth_net.cost_volume.depth_range
+
+    def step() -> None:
+        loss, _, _ = model.training_losses(_batch(), teacher=_Teacher())
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+
+    step()  # Adam has state for every parameter, as late in training
+    model.freeze_pose_and_range()
+    pose = [p.detach().clone() for p in model.pose_net.parameters()]
+    depth = [p.detach().clone() for p in model.depth_net.parameters()]
+    rng = (float(r.d_min), float(r.d_max))
+    step()
+    assert all(torch.equal(a, b) for a, b in zip(pose, model.pose_net.parameters()))
+    assert model.train().training and not model.pose_net.training  # batch-norm statistics frozen too
+    assert (float(r.d_min), float(r.d_max)) == rng
+    assert any(not torch.equal(a, b) for a, b in zip(depth, model.depth_net.parameters()))
+
+
 def test_cross_teaching_needs_a_teacher():
     model = MultiFrameDepthModel(ModelSettings(num_bins=8))
     with pytest.raises(ValueError, match="teacher"):
@@ -221,6 +245,18 @@ def test_streaming_lookup_by_frame_step_and_by_parallax():
     assert torch.allclose(results[5]["depth"], ref["depth"], atol=1e-4)
     with pytest.raises(ValueError, match="parallax"):
         StreamingDepth(model, K, lookup="far")
+    # V - 1 above the default buffer of 8 frames widens the buffer (the V = 10 row of the sweep)
+    assert StreamingDepth(model, K, num_sources=9, lookup="parallax").cache.maxlen == 9
+    with pytest.raises(ValueError, match="buffer"):
+        StreamingDepth(model, K, num_sources=9, lookup="parallax", buffer=4)
+    # matching at 1/2 measures the sweep in its own pixels: twice the 1/4 figure
+    half = MultiFrameDepthModel(
+        ModelSettings(num_bins=8, d_min_init=10.0, d_max_init=150.0, matching="gradients", matching_stride=2)
+    ).eval()
+    half.pose_net = _SidewaysPoses([2.1])
+    stream = StreamingDepth(half, K, num_sources=1, lookup="parallax")
+    last = [stream.push(f) for f in frames[:2]][-1]
+    assert last["sweep_px"][0] == pytest.approx(30 * 2.1 * (1 / 10 - 1 / 150), rel=1e-3)
 
 
 def test_the_teacher_runs_as_a_single_frame_model():
