@@ -12,8 +12,16 @@ fall-off (it changes every pixel's brightness between frames) does not move; and
 own learned features at initialisation (no ImageNet weights can be had here). Costs are aggregated over
 ``--window`` x ``--window`` feature pixels.
 
+``--poses-from CKPT`` repeats the sweep at the checkpoint's size with the poses a trained student would
+use: its PoseNet's consecutive estimates, chained as in streaming inference. Two rows per setting:
+``posenet`` (its poses and its learned plane range: what its cost volume sees) and ``posenet_direction``
+(its rotation and translation direction with the true translation length and the true depth range: what
+the direction alone costs), and ``two_view`` (the classical two-view rotation and direction of
+``geometry.two_view.relative_pose``, DIS flow and an essential matrix, with the true length and range).
+
     python -m experiments.cost_volume_information [--sizes 128x96 320x256] [--steps 1 3] [--strides 4 2]
-        [--planes 32] [--frames 12] [--out experiments/results/cost_volume_information.json]
+        [--planes 32] [--frames 12] [--poses-from STUDENT_CKPT]
+        [--out experiments/results/cost_volume_information.json]
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from experiments.common import add_output_argument, frames_tensor, held_out_sequ
 from geometry.camera import sweep_span
 from geometry.photometric import gradient_features
 from geometry.synthetic import held_out_scene
+from geometry.two_view import relative_pose
 from hybrid.cli import size_argument
 from hybrid.evaluation.depth import evaluate_depth
 from hybrid.io import write_json
@@ -49,25 +58,64 @@ def resnet_features(images: torch.Tensor, stride: int) -> torch.Tensor:
 FEATURES = {"gradients": gradient_features, "resnet": resnet_features}  # the two choices of model.matching
 
 
+def chained_poses(pose_net, images: torch.Tensor) -> np.ndarray:
+    """world_from_camera ``N,4,4`` of frames ``N,3,H,W`` from a PoseNet's consecutive estimates (frame 0 is
+    the world), as ``learning.inference.StreamingDepth`` chains them."""
+    world = [np.eye(4)]
+    with torch.no_grad():
+        for t in range(1, len(images)):
+            cur_from_prev = pose_net(images[t - 1 : t], images[t : t + 1])[0].double().numpy()
+            world.append(world[-1] @ np.linalg.inv(cur_from_prev))
+    return np.stack(world)
+
+
 def score(
-    size, step: int, stride: int, planes: int, frames: int, window: int, sequences, features: str
+    size,
+    step: int,
+    stride: int,
+    planes: int,
+    frames: int,
+    window: int,
+    sequences,
+    features: str,
+    student=None,
+    poses: str = "truth",
 ) -> dict:
+    """One row. ``poses``: "truth"; with a ``student``, "posenet" (its poses, its learned range) or
+    "posenet_direction" (its rotation and direction, the true length and range)."""
     W, H = size
     per_scene: dict[str, dict[str, list]] = {}
     spans = []
     for i, seq in enumerate(sequences):
         scene = held_out_scene(i)
         images = frames_tensor(seq.images)
+        posenet = poses in ("posenet", "posenet_direction")
+        estimated = chained_poses(student.pose_net, images) if posenet else None
         feats = FEATURES[features](images, stride)
         h, w = feats.shape[-2:]
         K = torch.from_numpy(seq.K).float()
         K_feat = feature_intrinsics(K[None], stride)[0]  # both put feature pixel j at input pixel s * j
         acc = per_scene.setdefault(scene, {"gt": [], "cv": [], "constant": []})
         for t in range(step, len(images)):
-            T = torch.from_numpy(np.linalg.inv(seq.world_from_camera[t - step]) @ seq.world_from_camera[t])
+            T_true = np.linalg.inv(seq.world_from_camera[t - step]) @ seq.world_from_camera[t]
             gt = seq.depths[t]
             valid = gt[(gt > 1e-3) & (gt < 150)]
             lo, hi = float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
+            if poses == "two_view":
+                est = relative_pose(seq.images[t], seq.images[t - step], seq.K)  # source_from_target
+                T_est = est.b_from_a.copy()
+                T_est[:3, 3] *= np.linalg.norm(T_true[:3, 3])
+                T_true = T_est
+            elif estimated is not None:
+                T_est = np.linalg.inv(estimated[t - step]) @ estimated[t]
+                if poses == "posenet":
+                    r = student.depth_net.cost_volume.depth_range
+                    lo, hi = float(r.d_min), float(r.d_max)
+                else:
+                    length = np.linalg.norm(T_true[:3, 3]) / max(np.linalg.norm(T_est[:3, 3]), 1e-9)
+                    T_est[:3, 3] *= length
+                T_true = T_est
+            T = torch.from_numpy(T_true)
             bins = depth_bins(lo, hi, planes)
             cost = build_cost_volume(
                 feats[t : t + 1], feats[t - step][None, None], T.float()[None, None], K_feat[None], bins
@@ -81,6 +129,7 @@ def score(
             acc["constant"].append(np.ones_like(gt))
             spans.append(float(sweep_span(K_feat, T[None], lo, hi, (h, w))[0]))
     out = {"features": features, "size": list(size), "step": step, "stride": stride, "feature_size": [w, h]}
+    out["poses"] = poses
     out["planes"] = planes
     out["sweep_span_px_median"] = float(np.median(spans))
     for scene, acc in per_scene.items():
@@ -99,30 +148,50 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--window", type=int, default=7, help="cost aggregation window in feature pixels")
     p.add_argument("--features", nargs="+", choices=list(FEATURES), default=list(FEATURES))
+    p.add_argument("--poses-from", metavar="CKPT", help="a student checkpoint: also its PoseNet's poses")
     add_output_argument(p, "cost_volume_information")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    student, pose_modes, sizes = None, ["truth"], args.sizes
+    if args.poses_from:
+        from hybrid.models import load_student
+
+        loaded = load_student(args.poses_from)
+        student, pose_modes = loaded.model, ["truth", "posenet", "posenet_direction", "two_view"]
+        sizes = [(loaded.cfg.data.width, loaded.cfg.data.height)]
     rows = []
-    for size in args.sizes:
+    for size in sizes:
         sequences = held_out_sequences(tuple(size), args.frames, args.sequences)
         for features in args.features:
             for stride in args.strides:
                 for step in args.steps:
-                    row = score(
-                        size, step, stride, args.planes, args.frames, args.window, sequences, features
-                    )
-                    rows.append(row)
-                    print(
-                        f"{features:9s} {size[0]}x{size[1]} stride {stride} step {step}: "
-                        f"sweep {row['sweep_span_px_median']:.2f} px; "
-                        + "  ".join(
-                            f"{s} {row[f'{s}_cv']:.3f} (const {row[f'{s}_constant']:.3f})"
-                            for s in ("lumen", "surface")
-                            if f"{s}_cv" in row
-                        ),
-                        flush=True,
-                    )
+                    for poses in pose_modes:
+                        row = score(
+                            size,
+                            step,
+                            stride,
+                            args.planes,
+                            args.frames,
+                            args.window,
+                            sequences,
+                            features,
+                            student,
+                            poses,
+                        )
+                        rows.append(row)
+                        print(
+                            f"{features:9s} {size[0]}x{size[1]} stride {stride} step {step} {poses:17s}: "
+                            f"sweep {row['sweep_span_px_median']:.2f} px; "
+                            + "  ".join(
+                                f"{s} {row[f'{s}_cv']:.3f} (const {row[f'{s}_constant']:.3f})"
+                                for s in ("lumen", "surface")
+                                if f"{s}_cv" in row
+                            ),
+                            flush=True,
+                        )
     report = {"planes": args.planes, "frames": args.frames, "window": args.window, "rows": rows}
+    if args.poses_from:
+        report["poses_from"] = str(args.poses_from)
     write_json(args.out, report)
     print(f"wrote {args.out}")
     return report

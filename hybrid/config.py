@@ -118,7 +118,9 @@ class OptimConfig:
     lr_step_epochs: int = 10  # lr x lr_gamma after this many epochs
     lr_gamma: float = 0.1
     grad_clip: float = 0.0
-    freeze_pose_range_step: int = 0  # student: PoseNet and plane range frozen from here (0: never; ManyDepth 75%)
+    freeze_pose_range_step: int = (
+        0  # student: PoseNet and plane range frozen from here (0: never; ManyDepth 75%)
+    )
 
 
 @dataclass

@@ -309,7 +309,11 @@ class DepthNet(nn.Module):
                 with torch.no_grad():
                     source_features = self.match_features(sources.flatten(0, 1)).unflatten(0, (B, V))
             cost = self.cost_volume(
-                tgt_match, source_features, src_from_tgt, feature_intrinsics(K, self.matching_stride), src_valid
+                tgt_match,
+                source_features,
+                src_from_tgt,
+                feature_intrinsics(K, self.matching_stride),
+                src_valid,
             )
             # Aggregation (and, matching at 1/2, the step down to the encoder's 1/4) as one centred average:
             # output pixel i covers matching pixels r*i +- k//2, i.e. input pixel 4*i, as the 1/4 features.

@@ -159,6 +159,25 @@ def test_cost_volume_information(tmp_path):
     assert _written(out)["rows"] == rows
 
 
+def test_cost_volume_information_with_a_students_poses(checkpoints, tmp_path):
+    out = tmp_path / "info.json"
+    student, _ = checkpoints
+    args = ["--poses-from", str(student), "--steps", "2", "--strides", "4", "--planes", "8"]
+    args += ["--frames", "4", "--sequences", "2", "--window", "3", "--features", "gradients"]
+    report = cost_volume_information.main([*args, "--out", str(out), "--threads", "1"])
+    rows = report["rows"]
+    assert [r["poses"] for r in rows] == ["truth", "posenet", "posenet_direction", "two_view"]
+    assert all(r["size"] == [64, 64] for r in rows)  # the checkpoint's size, not --sizes
+    # the true length is kept where only the direction is estimated: the sweep spans stay comparable
+    assert all(0 < r["sweep_span_px_median"] < 10 * rows[0]["sweep_span_px_median"] for r in rows)
+    truth_cv = [rows[0][f"{s}_cv"] for s in ("lumen", "surface")]
+    assert [rows[3][f"{s}_constant"] for s in ("lumen", "surface")] == [
+        rows[0][f"{s}_constant"] for s in ("lumen", "surface")
+    ]
+    assert all(0 < v < 5 for v in truth_cv)
+    assert _written(out)["poses_from"] == str(student)
+
+
 def test_cost_volume_upper_bound(tmp_path):
     out = tmp_path / "bound.json"
     args = ["--preset", "smoke", "--steps", "2", "--every", "1", "--held-out-sequences", "1"]

@@ -313,7 +313,12 @@ def test_static_camera_and_zeroed_cost_volume_each_take_a_quarter_of_the_samples
 def test_the_student_freezes_its_pose_net_and_range_at_the_configured_step(tmp_path):
     out = tmp_path / "run"
     common = ["--preset", "smoke", "--data", "synthetic", "--stage", "student", "--out", str(out)]
-    overrides = ["loss.cross_teaching=0", "model.pose_init=random", "optim.freeze_pose_range_step=4", "keep_last=2"]
+    overrides = [
+        "loss.cross_teaching=0",
+        "model.pose_init=random",
+        "optim.freeze_pose_range_step=4",
+        "keep_last=2",
+    ]
     assert main([*common, *[a for o in overrides for a in ("--set", o)]]) == 0
     rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     d_min = {r["step"]: r["d_min"] for r in rows if r["stage"].startswith("student")}
