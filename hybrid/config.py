@@ -172,7 +172,15 @@ def _cpu() -> TrainConfig:
     # departure from the paper is listed with its reason in the README (docs/experiments.md has the figures).
     cfg = TrainConfig(preset="cpu")
     cfg.data = DataConfig(width=128, height=96, synth_frames=60, synth_sequences=6, frame_step_max=3)
-    cfg.model = ModelConfig(num_bins=32, num_keypoints=384, pose_init="teacher")
+    # Light-insensitive matching features with aggregated, standardised costs (docs/multi_frame.md).
+    cfg.model = ModelConfig(
+        num_bins=32,
+        num_keypoints=384,
+        pose_init="teacher",
+        matching="gradients",
+        cost_aggregation=7,
+        cost_normalisation="standardise",
+    )
     cfg.loss = LossConfig(scale_band=0.1, pose_prior=1.0, pose_prior_in_photometric=True, cross_teaching=0.5)
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(

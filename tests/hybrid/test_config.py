@@ -121,6 +121,9 @@ def test_cpu_and_smoke_presets_differ_from_the_paper_only_where_said():
     assert (
         cpu.loss.pose_prior == 1.0 and cpu.loss.pose_prior_in_photometric and cpu.loss.cross_teaching == 0.5
     )
+    m = cpu.model
+    assert (m.matching, m.cost_aggregation, m.cost_normalisation) == ("gradients", 7, "standardise")
+    assert m.matching_stride == 4 and not cpu.loss.consistency_mask and m.range_source == "student"
 
 
 @pytest.mark.parametrize("row", sorted(ABLATIONS))
