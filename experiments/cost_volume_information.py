@@ -16,8 +16,11 @@ own learned features at initialisation (no ImageNet weights can be had here). Co
 use: its PoseNet's consecutive estimates, chained as in streaming inference. Two rows per setting:
 ``posenet`` (its poses and its learned plane range: what its cost volume sees) and ``posenet_direction``
 (its rotation and translation direction with the true translation length and the true depth range: what
-the direction alone costs), and ``two_view`` (the classical two-view rotation and direction of
-``geometry.two_view.relative_pose``, DIS flow and an essential matrix, with the true length and range).
+the direction alone costs), ``two_view`` (the classical two-view rotation and direction of
+``geometry.two_view.relative_pose``, DIS flow and an essential matrix, with the true length and range) and
+``posenet_refined`` (its pose refined by direct alignment: the gradient features of the lookup frame warped
+onto the target through the student's own single-frame depth, L1, 80 Adam steps on a 6-DoF update; its
+learned range). Each estimated row also gives the median translation-direction error in degrees.
 
     python -m experiments.cost_volume_information [--sizes 128x96 320x256] [--steps 1 3] [--strides 4 2]
         [--planes 32] [--frames 12] [--poses-from STUDENT_CKPT]
@@ -33,10 +36,11 @@ import torch
 import torch.nn.functional as F
 
 from experiments.common import add_output_argument, frames_tensor, held_out_sequences
-from geometry.camera import sweep_span
+from geometry.camera import pose_from_axis_angle, sweep_span
 from geometry.photometric import gradient_features
 from geometry.synthetic import held_out_scene
 from geometry.two_view import relative_pose
+from geometry.warp import warp_image
 from hybrid.cli import size_argument
 from hybrid.evaluation.depth import evaluate_depth
 from hybrid.io import write_json
@@ -69,6 +73,36 @@ def chained_poses(pose_net, images: torch.Tensor) -> np.ndarray:
     return np.stack(world)
 
 
+def refine_pose(
+    target: torch.Tensor,
+    source: torch.Tensor,
+    depth: torch.Tensor,
+    src_from_tgt: torch.Tensor,
+    K: torch.Tensor,
+    iterations: int = 80,
+) -> torch.Tensor:
+    """Direct alignment: ``src_from_tgt`` ``1,4,4`` updated to minimise the L1 gap between the target's
+    gradient features and the source's warped onto it through ``depth`` ``1,1,H,W`` (light-insensitive, as
+    the cost volume's); rotation step 2e-3 rad, translation step 2% of the initial length."""
+    g_tgt, g_src = gradient_features(target, 1), gradient_features(source, 1)
+    w = torch.zeros(1, 3, requires_grad=True)
+    v = torch.zeros(1, 3, requires_grad=True)
+    length = float(src_from_tgt[0, :3, 3].norm()) + 1e-3
+    optim = torch.optim.Adam([{"params": [w], "lr": 2e-3}, {"params": [v], "lr": 0.02 * length}])
+    for _ in range(iterations):
+        warped, valid = warp_image(g_src, depth, pose_from_axis_angle(w, v) @ src_from_tgt, K)
+        loss = ((warped - g_tgt).abs().sum(1, keepdim=True) * valid).sum() / valid.sum().clamp(min=1)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    return (pose_from_axis_angle(w, v) @ src_from_tgt).detach()
+
+
+def _direction_error_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
 def score(
     size,
     step: int,
@@ -85,11 +119,11 @@ def score(
     "posenet_direction" (its rotation and direction, the true length and range)."""
     W, H = size
     per_scene: dict[str, dict[str, list]] = {}
-    spans = []
+    spans, direction_errors = [], []
     for i, seq in enumerate(sequences):
         scene = held_out_scene(i)
         images = frames_tensor(seq.images)
-        posenet = poses in ("posenet", "posenet_direction")
+        posenet = poses in ("posenet", "posenet_direction", "posenet_refined")
         estimated = chained_poses(student.pose_net, images) if posenet else None
         feats = FEATURES[features](images, stride)
         h, w = feats.shape[-2:]
@@ -105,15 +139,31 @@ def score(
                 est = relative_pose(seq.images[t], seq.images[t - step], seq.K)  # source_from_target
                 T_est = est.b_from_a.copy()
                 T_est[:3, 3] *= np.linalg.norm(T_true[:3, 3])
+                direction_errors.append(_direction_error_deg(T_est[:3, 3], T_true[:3, 3]))
                 T_true = T_est
             elif estimated is not None:
                 T_est = np.linalg.inv(estimated[t - step]) @ estimated[t]
-                if poses == "posenet":
+                if poses in ("posenet", "posenet_refined"):
                     r = student.depth_net.cost_volume.depth_range
                     lo, hi = float(r.d_min), float(r.d_max)
+                    if poses == "posenet_refined":
+                        with torch.no_grad():
+                            depth = student(images[t : t + 1], None, None, K[None])["depth"]
+                        T_est = (
+                            refine_pose(
+                                images[t : t + 1],
+                                images[t - step : t - step + 1],
+                                depth,
+                                torch.from_numpy(T_est).float()[None],
+                                K[None],
+                            )[0]
+                            .double()
+                            .numpy()
+                        )
                 else:
                     length = np.linalg.norm(T_true[:3, 3]) / max(np.linalg.norm(T_est[:3, 3]), 1e-9)
                     T_est[:3, 3] *= length
+                direction_errors.append(_direction_error_deg(T_est[:3, 3], T_true[:3, 3]))
                 T_true = T_est
             T = torch.from_numpy(T_true)
             bins = depth_bins(lo, hi, planes)
@@ -132,6 +182,8 @@ def score(
     out["poses"] = poses
     out["planes"] = planes
     out["sweep_span_px_median"] = float(np.median(spans))
+    if direction_errors:
+        out["direction_error_deg_median"] = float(np.median(direction_errors))
     for scene, acc in per_scene.items():
         for name in ("cv", "constant"):
             out[f"{scene}_{name}"] = evaluate_depth(acc["gt"], acc[name], max_depth=150.0)["abs_rel"]["mean"]
@@ -157,7 +209,8 @@ def main(argv: list[str] | None = None) -> dict:
         from hybrid.models import load_student
 
         loaded = load_student(args.poses_from)
-        student, pose_modes = loaded.model, ["truth", "posenet", "posenet_direction", "two_view"]
+        student = loaded.model
+        pose_modes = ["truth", "posenet", "posenet_direction", "posenet_refined", "two_view"]
         sizes = [(loaded.cfg.data.width, loaded.cfg.data.height)]
     rows = []
     for size in sizes:

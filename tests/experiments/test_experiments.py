@@ -166,12 +166,15 @@ def test_cost_volume_information_with_a_students_poses(checkpoints, tmp_path):
     args += ["--frames", "4", "--sequences", "2", "--window", "3", "--features", "gradients"]
     report = cost_volume_information.main([*args, "--out", str(out), "--threads", "1"])
     rows = report["rows"]
-    assert [r["poses"] for r in rows] == ["truth", "posenet", "posenet_direction", "two_view"]
+    modes = ["truth", "posenet", "posenet_direction", "posenet_refined", "two_view"]
+    assert [r["poses"] for r in rows] == modes
+    assert "direction_error_deg_median" not in rows[0]
+    assert all(0 <= r["direction_error_deg_median"] <= 180 for r in rows[1:])
     assert all(r["size"] == [64, 64] for r in rows)  # the checkpoint's size, not --sizes
     # the true length is kept where only the direction is estimated: the sweep spans stay comparable
     assert all(0 < r["sweep_span_px_median"] < 10 * rows[0]["sweep_span_px_median"] for r in rows)
     truth_cv = [rows[0][f"{s}_cv"] for s in ("lumen", "surface")]
-    assert [rows[3][f"{s}_constant"] for s in ("lumen", "surface")] == [
+    assert [rows[4][f"{s}_constant"] for s in ("lumen", "surface")] == [
         rows[0][f"{s}_constant"] for s in ("lumen", "surface")
     ]
     assert all(0 < v < 5 for v in truth_cv)
@@ -263,3 +266,21 @@ def test_self_calibration(tmp_path):
     assert row["model"] == "SIMPLE_PINHOLE" and row["kind"] == "rendered"
     assert row["ok"] is False or (row["fx_true"] > 0 and abs(row["focal_error"]) < 10)
     assert report["summary"]["SIMPLE_PINHOLE rendered"]["runs"] == 1
+
+
+def test_direct_alignment_recovers_a_perturbed_pose_on_rendered_frames():
+    """refine_pose with the true depth pulls a pose 3 degrees and 30% of its length off back toward the truth."""
+    from experiments.common import frames_tensor, held_out_sequences
+    from geometry.camera import pose_from_axis_angle
+
+    seq = held_out_sequences((128, 96), 4, 1)[0]
+    images, K = frames_tensor(seq.images), torch.from_numpy(seq.K).float()[None]
+    true = torch.from_numpy(np.linalg.inv(seq.world_from_camera[0]) @ seq.world_from_camera[3]).float()[None]
+    off = pose_from_axis_angle(torch.tensor([[0.0, 0.05, 0.0]]), 0.3 * true[:, :3, 3]) @ true
+    depth = torch.from_numpy(seq.depths[3]).float()[None, None]
+    refined = cost_volume_information.refine_pose(images[3:4], images[0:1], depth, off, K, iterations=150)
+
+    def error(T):
+        return (T[0, :3, 3] - true[0, :3, 3]).norm() + (T[0, :3, :3] - true[0, :3, :3]).norm() * 10
+
+    assert error(refined) < 0.5 * error(off)
