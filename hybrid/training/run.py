@@ -3,8 +3,8 @@
 A run directory holds ``config.toml`` (resolved), ``checkpoints/`` (``student.pt`` / ``teacher.pt``: the
 weights to use; ``*_state.pt``: the latest full state for ``--resume``; the newest ``keep_last`` step
 snapshots, see ``hybrid.training.loop``), ``log.jsonl`` (one JSON object per logged step), TensorBoard event
-files under ``tb/``, ``summary.json`` at the end, and the marker of a folder this tool wrote
-(``hybrid.outputs``).
+files under ``tb/``, ``summary.json`` at the end, the marker of a folder this tool wrote
+(``hybrid.outputs``) and, for a run given ``--teacher``, ``teacher_path.txt`` (what ``--resume`` reloads).
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ logger = logging.getLogger(__name__)
 WRITTEN_BY = "hybrid.train"
 
 STAGES = ("teacher", "student", "all")
+TEACHER_FILE = "teacher_path.txt"  # the --teacher checkpoint a run was started with
 
 
 @dataclass
@@ -143,6 +144,8 @@ def start_run_dir(opts: TrainOptions) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / MARKER).exists():
         write_marker(run_dir, WRITTEN_BY)
+    if opts.teacher:  # a resumed student-only run finds its teacher again
+        write_text_atomic(run_dir / TEACHER_FILE, f"{Path(opts.teacher).resolve()}\n")
 
 
 def truncate_log(path: Path, steps: dict[str, int]) -> None:
@@ -214,6 +217,10 @@ def run_training(opts: TrainOptions) -> dict:
     if opts.stage in ("student", "all"):
         if teacher is None and (cfg.loss.cross_teaching > 0 or cfg.model.pose_init == "teacher"):
             path = Path(opts.teacher) if opts.teacher else run_dir / "checkpoints" / "teacher.pt"
+            recorded = run_dir / TEACHER_FILE
+            if not opts.teacher and not path.is_file() and opts.resume and recorded.is_file():
+                path = Path(recorded.read_text().strip())
+                logger.info("resuming with the teacher the run was started with: %s", path)
             if not opts.teacher and not path.is_file():
                 raise TrainingError(
                     f"{path}: this run has no teacher of its own; pass --teacher CKPT (on --resume, the one "

@@ -330,3 +330,31 @@ def test_the_student_freezes_its_pose_net_and_range_at_the_configured_step(tmp_p
     depth = [k for k in final if k.startswith("depth_net.") and final[k].is_floating_point()]
     assert pose and all(torch.equal(final[k], snap[k]) for k in pose)
     assert any(not torch.equal(final[k], snap[k]) for k in depth)
+
+
+def test_a_student_only_run_resumes_with_the_teacher_it_was_started_with(tmp_path):
+    cfg = make_config("smoke")
+    torch.manual_seed(0)
+    teacher = tmp_path / "elsewhere" / "teacher.pt"
+    teacher.parent.mkdir()
+    from hybrid.checkpoint import save_checkpoint
+    from hybrid.config import config_to_dict
+    from hybrid.models import build_teacher
+
+    save_checkpoint(
+        teacher,
+        {
+            "kind": "teacher",
+            "model": build_teacher(cfg).state_dict(),
+            "config": config_to_dict(cfg),
+            "step": 0,
+        },
+    )
+    out = tmp_path / "run"
+    common = ["--preset", "smoke", "--data", "synthetic:surface", "--stage", "student", "--out", str(out)]
+    assert main([*common, "--teacher", str(teacher), "--set", "optim.max_steps=2"]) == 0
+    assert (out / "teacher_path.txt").read_text().strip() == str(teacher.resolve())
+    assert main([*common, "--resume", "--set", "optim.max_steps=3"]) == 0  # no --teacher this time
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["stage"] == "student:student"] == [1, 2, 3]
+    assert "cross_teaching" in rows[-1]  # the teacher was there: cross-teaching ran
