@@ -28,8 +28,8 @@ from hybrid.cli import lookup_argument
 from hybrid.evaluation.depth import evaluate_depth
 from hybrid.evaluation.tables import format_table
 from hybrid.io import write_json
-from hybrid.models import build_student, load_student, load_teacher
-from learning.inference import SingleFrameModel, StreamingDepth
+from hybrid.models import build_student, load_model, load_student
+from learning.inference import StreamingDepth
 
 SCENES = ("lumen", "surface")
 
@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.untrained:
         torch.manual_seed(0)
         models["untrained"] = build_student(cfg).eval()
-    teacher = SingleFrameModel(load_teacher(args.teacher, cfg)) if args.teacher else None
+    # the teacher behind the student's interface, as hybrid.reconstruct runs a teacher checkpoint
+    teacher = load_model(args.teacher, kinds=("teacher",)).model if args.teacher else None
     size = (cfg.data.width, cfg.data.height)
     # per sequence: ground truth, scene, and each model's depth maps for each V
     gts, scenes, preds = [], [], []

@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K|parallax",
         help="which earlier frames: K = frames t-K, t-2K, ... (1 = the previous frames, as the paper); "
         f"'parallax' = of the last {LOOKUP_BUFFER}, the newest that give the plane sweep {MIN_SWEEP_PX:g} "
-        f"feature pixels of parallax (default {DEFAULT_LOOKUP})",
+        f"matching pixels of parallax (default {DEFAULT_LOOKUP})",
     )
     p.add_argument("--frames", type=int, metavar="N", help="use only the first N frames (default: all)")
     p.add_argument(

@@ -298,9 +298,7 @@ class DepthNet(nn.Module):
         self._check_inputs(target, sources, source_features, src_from_tgt, K, src_valid, zero_cost_volume)
         B, _, H, W = target.shape
         half, tgt_feat = self.feature_extractor(target)
-        tgt_match = (
-            gradient_features(target, self.matching_stride) if self.matching == "gradients" else tgt_feat
-        )
+        tgt_match = self.match_features(target) if self.matching == "gradients" else tgt_feat
         lookup_given = sources is not None or source_features is not None
         if self.use_cost_volume and lookup_given:
             if source_features is None:

@@ -209,29 +209,34 @@ class StreamingDepth:
         self.world_from_prev: torch.Tensor | None = None
         self.count = 0
 
-    def _spans(self, world_from_cam: torch.Tensor) -> torch.Tensor:
-        """Sweep span (matching-feature pixels) of every cached frame as a lookup frame of the current one."""
-        feats = self.cache[0][0]
+    def _spans(self, src_from_tgt: torch.Tensor) -> list[float]:
+        """Sweep spans (matching-feature pixels) of cached frames at poses ``N,1,4,4`` from the current one."""
         r = self.model.depth_net.cost_volume.depth_range
-        src_from_tgt = torch.cat([inverse_se3(c[1]) @ world_from_cam for c in self.cache])
         K_feat = feature_intrinsics(self.K, self.model.depth_net.matching_stride)[0]
-        return sweep_span(K_feat, src_from_tgt, float(r.d_min), float(r.d_max), feats.shape[-2:], 2)
+        hw = self.cache[0][0].shape[-2:]
+        return sweep_span(K_feat, src_from_tgt, float(r.d_min), float(r.d_max), hw, 2).tolist()
 
-    def _sources(self, world_from_cam: torch.Tensor) -> tuple[list, list[int], list[float]]:
-        """The chosen cached (features, world_from_camera), newest first, their ages and sweep spans."""
+    def _sources(self, world_from_cam: torch.Tensor) -> tuple[list, list, list[int], list[float]]:
+        """The chosen cached features and their ``1,4,4`` src_from_tgt poses, newest first, their ages and
+        sweep spans (computed for every cached frame only when the choice needs them)."""
         n = len(self.cache)
         if n == 0 or self.num_sources == 0:
-            return [], [], []
-        spans = self._spans(world_from_cam).tolist()
+            return [], [], [], []
         if self.lookup == LOOKUP_PARALLAX:
+            poses = [inverse_se3(c[1]) @ world_from_cam for c in self.cache]
+            spans = self._spans(torch.stack(poses))
             newest_first = list(range(n - 1, -1, -1))
             picked = [i for i in newest_first if spans[i] >= self.min_sweep_px][: self.num_sources]
             rest = sorted((i for i in newest_first if i not in picked), key=lambda i: -spans[i])
             picked = sorted(picked + rest[: self.num_sources - len(picked)], reverse=True)
+            poses, spans = [poses[i] for i in picked], [spans[i] for i in picked]
         else:
             step = self.lookup
             picked = [n - i * step for i in range(1, self.num_sources + 1) if i * step <= n] or [0]
-        return [self.cache[i] for i in picked], [n - i for i in picked], [spans[i] for i in picked]
+            poses = [inverse_se3(self.cache[i][1]) @ world_from_cam for i in picked]
+            spans = self._spans(torch.stack(poses))
+        feats = [self.cache[i][0] for i in picked]
+        return feats, poses, [n - i for i in picked], spans
 
     @torch.no_grad()
     def push(self, frame: torch.Tensor) -> dict:
@@ -245,10 +250,10 @@ class StreamingDepth:
                 # One pose estimate per frame: earlier (previous frame) -> later (this frame).
                 cur_from_prev = self.model.pose_net(self.prev_image, frame)
                 world_from_cam = self.world_from_prev @ inverse_se3(cur_from_prev)
-            sources, ages, spans = self._sources(world_from_cam)
+            sources, poses, ages, spans = self._sources(world_from_cam)
             if sources:
-                feats = torch.stack([c[0] for c in sources], 1)  # 1,V,C,h,w
-                src_from_tgt = torch.stack([inverse_se3(c[1]) @ world_from_cam for c in sources], 1)
+                feats = torch.stack(sources, 1)  # 1,V,C,h,w
+                src_from_tgt = torch.stack(poses, 1)  # 1,V,4,4
                 out = self.model(frame, None, src_from_tgt, self.K, source_features=feats)
             else:
                 out = self.model(frame, None, None, self.K)

@@ -120,13 +120,18 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def cross_teaching_loss(
-    student_depth: torch.Tensor, teacher_depth: torch.Tensor, mask: torch.Tensor | None = None
+    student_depth: torch.Tensor,
+    teacher_depth: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    only: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Cross-teaching consistency (paper Eq. 10): mean over valid pixels of |D - D_hat| / (D + D_hat).
 
     The teacher's depth is median-aligned per image to the student's (over the valid pixels) because the two
     networks' scales differ, and the aligned teacher is detached: no gradient reaches the teacher, nor
-    flows through the alignment factor. Args: ``B,1,H,W`` depths, mask ``B,1,H,W`` or None. Returns a scalar.
+    flows through the alignment factor. Args: ``B,1,H,W`` depths, mask ``B,1,H,W`` or None; ``only``
+    ``B,1,H,W`` bool: count the difference only there, still divided by the number of valid pixels.
+    Returns a scalar.
     """
     _check_depth("student_depth", student_depth)
     if teacher_depth.shape != student_depth.shape:
@@ -135,7 +140,11 @@ def cross_teaching_loss(
         )
     valid = _check_mask(mask, student_depth)
     teacher = median_align(teacher_depth.detach(), student_depth.detach(), valid).detach()
-    return _masked_mean(relative_difference(student_depth, teacher), valid)
+    difference = relative_difference(student_depth, teacher)
+    if only is None:
+        return _masked_mean(difference, valid)
+    weight = (only.bool() & valid.bool()).to(difference.dtype)
+    return (difference * weight).sum() / valid.sum().clamp(min=1)
 
 
 def cost_volume_trust(
@@ -169,11 +178,7 @@ def masked_cross_teaching_loss(
     """Cross-teaching where the cost volume is not trusted (ManyDepth's consistency loss, in the paper's
     relative form): the sum of |D - D_hat| / (D + D_hat) over the ``untrusted`` pixels ``B,1,H,W``, divided by
     the number of valid pixels, so the term shrinks as the cost volume earns trust."""
-    _check_depth("student_depth", student_depth)
-    valid = _check_mask(mask, student_depth)
-    teacher = median_align(teacher_depth.detach(), student_depth.detach(), valid).detach()
-    weight = (untrusted.bool() & valid.bool()).to(student_depth.dtype)
-    return (relative_difference(student_depth, teacher) * weight).sum() / valid.sum().clamp(min=1)
+    return cross_teaching_loss(student_depth, teacher_depth, mask, only=untrusted)
 
 
 def self_teaching_loss(

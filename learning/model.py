@@ -365,9 +365,8 @@ class MultiFrameDepthModel(nn.Module):
                 teacher_depth = teacher.predict_depth(batch["images"][:, 0])
             if self.settings.consistency_mask:
                 cv_trusted = self.cost_volume_trust(batch, outputs, teacher_depth)
-        if (
-            update_range and self.training and not self.range_frozen
-        ):  # after the trust, which compares with this step's planes
+        # after the trust, which compares with this step's planes
+        if update_range and self.training and not self.range_frozen:
             range_depth = outputs["depth"]
             if self.settings.range_source == "teacher":
                 if teacher_depth is None:
