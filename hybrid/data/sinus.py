@@ -3,7 +3,8 @@
 Layout (``data/sinus-liu-seg13/README.md``)::
 
     00004584.jpg ...            undistorted frames named by frame id (8 digits)
-    camera_intrinsics_per_view  fx, fy, cx, cy in pixels, one number a line (a group of 4 per view, or one)
+    camera_intrinsics_per_view  fx fy cx cy in pixels per view (this sequence: one number a line), or f cx cy
+                                per view (other sequences of the source; one line of 3, or 3 lines of 1)
     motion.yaml                 ROS-style poses, one per frame in visible_view_indexes order: position = camera
                                 centre, quaternion (x, y, z, w) = R_world_from_camera (camera-to-world)
     structure.ply               ASCII PLY, sparse SfM points in world coordinates
@@ -112,14 +113,14 @@ def read_sinus(path: str | os.PathLike) -> SinusReconstruction:
         )
     images = [images_by_id[i] for i in frame_ids]
 
-    K = _read_intrinsics_per_view(root / _INTRINSICS)
+    size = common_image_size(images)
+    K = _read_intrinsics_per_view(root / _INTRINSICS, size)
     T = _read_motion_yaml(root / _MOTION)
     if len(T) != len(frame_ids):
         raise SequenceError(f"{root / _MOTION}: {len(T)} poses for {len(frame_ids)} frames")
     points = _read_ascii_ply_vertices(root / "structure.ply")
     visibility = _read_view_indexes_per_point(root / "view_indexes_per_point", frame_ids, len(points))
 
-    size = common_image_size(images)
     mask = None
     for name in ("undistorted_mask.bmp", "undistorted_mask.png", "undistorted_mask.jpg"):
         if (root / name).is_file():
@@ -160,20 +161,51 @@ def _read_frame_ids(root: Path) -> np.ndarray:
     return np.array(ids, dtype=np.int64)
 
 
-def _read_intrinsics_per_view(path: Path) -> np.ndarray:
+def _read_intrinsics_per_view(path: Path, size_hw: tuple[int, int]) -> np.ndarray:
+    """The one K of the views, from either layout of Liu et al.'s file.
+
+    ``fx fy cx cy`` per view (this sequence: four numbers, one a line) or ``f cx cy`` per view (other sequences
+    of the source: a line of three, or three lines of one). With one number a line the group size is what
+    makes every view's group equal and puts the principal point inside the ``size_hw`` image; a file that
+    fits neither, or both, is refused.
+    """
     try:
-        values = [float(v) for v in path.read_text().split()]
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        values = [float(v) for row in rows for v in row]
     except ValueError as e:
-        raise SequenceError(f"{path}: expected numbers fx fy cx cy ({e})") from None
-    if not values or len(values) % 4:
-        raise SequenceError(f"{path}: expected groups of 4 numbers (fx fy cx cy), got {len(values)} numbers")
-    groups = np.array(values).reshape(-1, 4)
-    if not np.allclose(groups, groups[0], rtol=0, atol=1e-9):
-        raise SequenceError(f"{path}: the views have different intrinsics; one K per sequence is supported")
-    fx, fy, cx, cy = groups[0]
-    if fx <= 0 or fy <= 0:
-        raise SequenceError(f"{path}: focal lengths must be positive, got fx={fx}, fy={fy}")
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        raise SequenceError(f"{path}: expected numbers (fx fy cx cy, or f cx cy, per view) ({e})") from None
+    widths = {len(row) for row in rows}
+    if not values:
+        raise SequenceError(f"{path}: empty; expected fx fy cx cy (or f cx cy) per view")
+    if widths == {1}:
+        group_sizes = [g for g in (4, 3) if len(values) % g == 0]
+    elif widths in ({3}, {4}):
+        group_sizes = list(widths)
+    else:
+        group_sizes = []
+    H, W = size_hw
+    readings: list[tuple[int, np.ndarray]] = []
+    why: list[str] = []
+    for g in group_sizes:
+        groups = np.array(values).reshape(-1, g)
+        name = "fx fy cx cy" if g == 4 else "f cx cy"
+        if not np.allclose(groups, groups[0], rtol=0, atol=1e-9):
+            why.append(f"as {name}: the {len(groups)} views differ (one K per sequence is supported)")
+            continue
+        fx, fy, cx, cy = groups[0] if g == 4 else (groups[0][0], *groups[0])
+        if not (fx > 0 and fy > 0 and 0 < cx < W and 0 < cy < H):
+            why.append(
+                f"as {name}: f {fx:g}, {fy:g} or principal point ({cx:g}, {cy:g}) impossible for {W}x{H}"
+            )
+            continue
+        readings.append((g, np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])))
+    if len(readings) == 1:
+        return readings[0][1]
+    if len(readings) > 1:
+        raise SequenceError(f"{path}: ambiguous: {len(values)} numbers read as fx fy cx cy and as f cx cy")
+    got = f"{len(values)} numbers in lines of {sorted(widths)}"
+    detail = "; ".join(why) if why else "the count fits neither groups of 4 nor of 3"
+    raise SequenceError(f"{path}: fits neither layout (fx fy cx cy, or f cx cy, per view): {got}: {detail}")
 
 
 _POSE_RE = re.compile(r"^\s*poses\[(\d+)\]:\s*$")

@@ -85,9 +85,33 @@ def test_tiny_folder(tiny):
     assert read_sequence(root).units == "sfm"  # detected by read_sequence too
 
 
+@pytest.mark.parametrize(
+    "text, K",
+    [
+        ("30.5\n31\n19.25\n14.5\n" * 3, [30.5, 31, 19.25, 14.5]),  # fx fy cx cy, one number a line
+        ("30.5 31 19.25 14.5\n" * 2, [30.5, 31, 19.25, 14.5]),  # fx fy cx cy a line
+        ("30.5 19.25 14.5\n" * 3, [30.5, 30.5, 19.25, 14.5]),  # f cx cy a line, one per view
+        ("30.5\n19.25\n14.5\n" * 3, [30.5, 30.5, 19.25, 14.5]),  # f cx cy, one number a line
+        # 12 numbers fit groups of 3 and of 4; only groups of 3 make the views agree
+        ("30.5\n19.25\n14.5\n" * 4, [30.5, 30.5, 19.25, 14.5]),
+    ],
+)
+def test_both_intrinsics_layouts(tiny, text, K):
+    root = tiny[0]
+    (root / "camera_intrinsics_per_view").write_text(text)
+    fx, fy, cx, cy = K
+    np.testing.assert_array_equal(read_sinus(root).sequence.K, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+
+
 def _break(root: Path, case: str) -> str:
-    if case == "intrinsics count":
-        (root / "camera_intrinsics_per_view").write_text("30\n31\n19\n")
+    if case == "intrinsics count":  # 5 numbers: neither groups of 4 nor of 3
+        (root / "camera_intrinsics_per_view").write_text("30\n31\n19\n14\n2\n")
+        return "camera_intrinsics_per_view"
+    if case == "intrinsics ragged":
+        (root / "camera_intrinsics_per_view").write_text("30 19 14\n30 31 19 14\n")
+        return "camera_intrinsics_per_view"
+    if case == "intrinsics off image":  # f cx cy with the principal point outside the 40x30 frames
+        (root / "camera_intrinsics_per_view").write_text("30 90 14\n")
         return "camera_intrinsics_per_view"
     if case == "intrinsics differ":
         (root / "camera_intrinsics_per_view").write_text("30\n31\n19\n14\n30\n31\n20\n14\n")
@@ -125,6 +149,8 @@ def _break(root: Path, case: str) -> str:
     "case",
     [
         "intrinsics count",
+        "intrinsics ragged",
+        "intrinsics off image",
         "intrinsics differ",
         "pose count",
         "pose incomplete",
