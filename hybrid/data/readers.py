@@ -8,6 +8,10 @@ The plain sequence folder is the project's own format (the synthetic generator w
     depth/000000.npy ...   float32 H,W depth in mm, or 16-bit PNG in mm; 0 means no measurement (optional)
     poses.txt              TUM "t tx ty tz qx qy qz qw", world_from_camera, one line per image (optional)
     mask.png               field of view, nonzero = valid (optional)
+
+Without ``mask.png`` a video or folder gets its field of view from the frames themselves
+(``Sequence.with_mask_from_frames``: the pixels dark in every sampled frame that reach the frame's
+edge), and ``notes`` says so; a frame filled to its corners gets no mask.
 """
 
 from __future__ import annotations
@@ -105,7 +109,8 @@ def _read_video(path: Path) -> Sequence:
         logger.info("%s: %s", path, notes[-1])
     mask_path = path.with_name(MASK_NAME)
     mask = checked_mask(mask_path, frames.size) if mask_path.is_file() else None
-    return Sequence(images=frames, K=K, mask=mask, name=path.stem, source=path, notes=tuple(notes))
+    seq = Sequence(images=frames, K=K, mask=mask, name=path.stem, source=path, notes=tuple(notes))
+    return seq if mask is not None else seq.with_mask_from_frames(mask_path)
 
 
 def _read_folder(root: Path) -> Sequence:
@@ -163,5 +168,7 @@ def _read_folder(root: Path) -> Sequence:
         source=root,
         notes=notes,
     )
+    if mask is None:
+        seq = seq.with_mask_from_frames(mask_path)
     logger.debug("read %r from %s", seq, root)
     return seq

@@ -42,7 +42,8 @@ class TripletDataset(Dataset):
 
     Args:
         sequences: sequences with intrinsics and at least 3 frames each.
-        width, height: network input size; frames (and K, mask, depth) are resized to it.
+        width, height: network input size; frames (and K, mask, depth) are cropped to the field-of-view mask's
+            bounding box, as at inference, and resized to it.
         num_lookup: cost-volume frames t-1 ... t-num_lookup.
         static_prob, zero_cv_prob: ManyDepth's augmentation probabilities (DESIGN.md point 8).
         color_aug: apply :func:`color_jitter` to the network inputs.
@@ -91,6 +92,8 @@ class TripletDataset(Dataset):
                     f"{seq.source or seq.name}: {len(seq)} frames; training needs at least 3 (t-1, t, t+1)"
                 )
             seq.require_K()
+            if seq.mask is not None and not seq.mask.all():
+                seq = seq.cropped_to_mask()  # as at inference (hybrid.reconstruction.frames.plan_frames)
             self.sequences.append(seq.resized(width, height) if seq.size != (height, width) else seq)
         self.width, self.height = width, height
         self.num_lookup = num_lookup

@@ -9,6 +9,7 @@ whose frames, depth, mask and K all describe the same transformed pixels. Every 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from geometry.camera import crop_intrinsics, resize_intrinsics
+from geometry.fov import fov_mask_from_frames
 from hybrid.data.files import (
     Crop,
     Resize,
@@ -29,7 +31,11 @@ from hybrid.data.files import (
 )
 from hybrid.errors import SequenceError
 
-__all__ = ["Sequence", "SequenceError"]
+__all__ = ["Sequence", "SequenceError", "MASK_SAMPLE_FRAMES"]
+
+logger = logging.getLogger(__name__)
+
+MASK_SAMPLE_FRAMES = 24  # frames, evenly spread, that a field of view is estimated from
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,7 +206,9 @@ class Sequence:
     def require_K(self) -> np.ndarray:
         """K, or a ``SequenceError`` saying why it is missing (for callers that cannot estimate it)."""
         if self.K is None:
-            why = " ".join(self.notes) or "no intrinsics were given"
+            why = (
+                " ".join(n for n in self.notes if "K" in n or "intrinsics" in n) or "no intrinsics were given"
+            )
             raise SequenceError(f"{self.source or self.name}: intrinsics are unknown: {why}")
         return self.K
 
@@ -227,6 +235,23 @@ class Sequence:
         K = None if self.K is None else crop_intrinsics(self.K, x0, y0)
         mask = None if self.mask is None else apply_ops(self.mask, (op,), nearest=True)
         return replace(self, K=K, mask=mask, ops=self.ops + (op,))
+
+    def with_mask_from_frames(self, mask_path: Path | None = None) -> Sequence:
+        """This sequence with the field of view found in its frames (``geometry.fov.fov_mask_from_frames`` on
+        ``MASK_SAMPLE_FRAMES`` evenly spread frames; a note says so), or unchanged when they fill the frame.
+        ``mask_path``: where a user's own mask would go, named in the note."""
+        n = len(self)
+        picks = np.unique(np.linspace(0, n - 1, min(n, MASK_SAMPLE_FRAMES)).round().astype(int))
+        mask = fov_mask_from_frames(self.image(int(i)) for i in picks)
+        if mask is None:
+            return self
+        where = f"; write {mask_path} to override" if mask_path is not None else ""
+        note = (
+            f"field of view estimated from {len(picks)} frames (pixels dark in every one, reaching the "
+            f"frame's edge): {100 * mask.mean():.0f}% of the frame{where}"
+        )
+        logger.info("%s: %s", self.source or self.name, note)
+        return replace(self, mask=mask, notes=tuple(self.notes) + (note,))
 
     def cropped_to_mask(self) -> Sequence:
         """Crop to the bounding box of the field-of-view mask (drops the black border of round views)."""

@@ -136,6 +136,8 @@ def read_sinus(path: str | os.PathLike) -> SinusReconstruction:
         units="sfm",
         notes=("world units are arbitrary SfM units, not mm: compare depth after per-frame median scaling",),
     )
+    if mask is None:
+        seq = seq.with_mask_from_frames(root / "undistorted_mask.png")
     return SinusReconstruction(sequence=seq, points_world=points, visibility=visibility, frame_ids=frame_ids)
 
 

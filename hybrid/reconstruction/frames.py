@@ -10,7 +10,7 @@ import numpy as np
 
 from geometry.camera import crop_intrinsics, resize_depth, resize_intrinsics
 from hybrid.data.sequence import Sequence
-from hybrid.errors import ReconstructionError, SequenceError
+from hybrid.errors import ReconstructionError
 
 __all__ = ["FramePlan", "plan_frames", "frame_names"]
 
@@ -63,12 +63,9 @@ def plan_frames(seq: Sequence, width: int, height: int) -> FramePlan:
             f"network input size must be positive multiples of 32, got {width}x{height}"
         )
     H, W = seq.size
-    if seq.mask is not None:
-        ys, xs = np.nonzero(seq.mask)
-        if len(xs) == 0:
-            raise SequenceError(f"{seq.source or seq.name}: the field-of-view mask is empty")
-        crop = (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
-        cropped = seq.cropped(*crop)
+    if seq.mask is not None and not seq.mask.all():
+        cropped = seq.cropped_to_mask()  # the crop training uses too (hybrid.data.samples.TripletDataset)
+        crop = cropped.ops[-1].x0, cropped.ops[-1].y0, cropped.size[1], cropped.size[0]
     else:
         crop = (0, 0, W, H)
         cropped = seq

@@ -461,3 +461,47 @@ def test_crop_errors(data):
     with pytest.raises(SequenceError, match="no mask"):
         seq.cropped_to_mask()
     assert Sequence(images=data[0], K=None).resized(16, 12).K is None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Field of view from the frames when no mask file is given
+# ----------------------------------------------------------------------------------------------------------
+def _round_view_frames(n: int, w: int = 96, h: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    yy, xx = np.mgrid[:h, :w]
+    view = (xx - w / 2) ** 2 + (yy - h / 2) ** 2 < (0.45 * h) ** 2
+    rng = np.random.default_rng(0)
+    frames = rng.integers(50, 200, size=(n, h, w, 3), dtype=np.uint8)
+    frames[:, ~view] = 0
+    return frames, view
+
+
+@pytest.mark.parametrize("kind", ["folder", "video"])
+def test_mask_from_frames_without_mask_file(tmp_path, kind):
+    frames, view = _round_view_frames(6)
+    if kind == "folder":
+        path = tmp_path / "seq"
+        write_sequence(path, frames, K)
+    else:
+        path = tmp_path / "clip.avi"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, frames.shape[2:0:-1])
+        for f in frames:
+            writer.write(f[:, :, ::-1])
+        writer.release()
+    seq = read_sequence(path)
+    assert seq.mask is not None
+    assert (seq.mask & view).sum() / (seq.mask | view).sum() > 0.85 and (seq.mask & ~view).sum() < 10
+    assert any("field of view estimated" in n and "mask.png" in n for n in seq.notes)
+    # a mask file wins over the estimate
+    cv2.imwrite(
+        str(path.parent / "mask.png" if kind == "video" else path / "mask.png"),
+        np.full((64, 96), 255, np.uint8),
+    )
+    assert read_sequence(path).mask.all()
+
+
+def test_no_mask_for_frames_filled_to_the_corners(tmp_path):
+    frames, _ = _round_view_frames(4)
+    frames[:] = np.maximum(frames, 40)  # no black border
+    write_sequence(tmp_path / "seq", frames, K)
+    seq = read_sequence(tmp_path / "seq")
+    assert seq.mask is None and not any("field of view" in n for n in seq.notes)
