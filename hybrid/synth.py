@@ -20,6 +20,12 @@ EXAMPLES = """examples:
   python -m hybrid.synth out/lumen --scene lumen --frames 60 --seed 0
   python -m hybrid.synth out/surface --scene surface --frames 60 --size 320x256 --texture strong
   python -m hybrid.synth out/round --fov-mask --no-flicker --hfov 90
+  python -m hybrid.synth out/wide --size 448x252 --fov-mask   # 16:9, round field of view, like sinus video
+
+The defaults look like real sinus endoscopy (tools/frame_stats.py of every seed inside the envelope of
+real frames: python -m experiments.frame_realism; docs/synthetic_realism.md): smooth wet tissue, a few
+bright glints, thin vessels, organic folds, mild motion blur and sensor noise; the camera adapts its
+glint, black level, white balance and edge enhancement per sequence.
 """
 
 
@@ -49,7 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--hfov", type=float, default=72.0, help="horizontal field of view in degrees (default 72)"
     )
-    p.add_argument("--fov-mask", action="store_true", help="black circular border, written as mask.png")
+    p.add_argument(
+        "--fov-mask",
+        action="store_true",
+        help="round field of view with a black border, written as mask.png: on a 5:4 frame the circle "
+        "clips the corners, on a wide one (e.g. 16:9, --size 448x252) its diameter is the frame height",
+    )
     p.add_argument("--no-flicker", action="store_true", help="constant exposure gain noise (flicker 0)")
     p.add_argument(
         "--overwrite",

@@ -5,11 +5,14 @@ Two scene families, both deterministic for a ``numpy.random.Generator``: a colon
 (:mod:`.lumen`) and SCARED-like tissue seen from 40-150 mm (:mod:`.surface`). The modules, in the order a
 frame is made:
 
-- :mod:`.textures`: periodic grids, spectral noise and the mip-mapped tissue texture;
+- :mod:`.textures`: periodic grids, spectral noise and the mip-mapped tissue texture (smooth mucosa,
+  large pale and red areas, thin branching vessels);
 - :mod:`.lumen`, :mod:`.surface`: the scenes and their ``make_`` / ``from_`` constructors;
 - :mod:`.marching`, :mod:`.tracing`: sphere tracing with a cone pre-pass, and :func:`trace` of one view;
 - :mod:`.shading`: :func:`shade`, a point light at the camera;
-- :mod:`.sensor`: intrinsics, field-of-view mask, vignetting and :func:`develop`, the camera response;
+- :mod:`.sensor`: intrinsics, field-of-view mask, vignetting, motion blur and :func:`develop`, the camera
+  response;
+- :mod:`.calibration`: the camera adapts glints, black level and white balance to each sequence;
 - :mod:`.trajectories`, :mod:`.appearance`: camera paths with pauses and per-seed camera parameters;
 - :mod:`.sequence`: :func:`iter_frames` and :func:`render_sequence`, whole sequences in memory.
 

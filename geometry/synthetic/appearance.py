@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Appearance", "sample_appearance"]
+__all__ = ["APPEARANCE_RANGES", "Appearance", "sample_appearance"]
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,11 @@ class Appearance:
     auto_exposure: 0 = fixed exposure (that of frame 0), 1 = every frame driven to the set-point.
     vignetting, light_cone: lens vignetting strength and the light guide's falloff exponent (cos^k of the
         angle to the optical axis), see :func:`geometry.synthetic.sensor.vignetting_map`.
-    gamma, black_level, noise_std, blur_sigma: the camera response (``geometry.synthetic.sensor.develop``).
+    gamma, black_level, noise_std, blur_sigma, sharpen: the camera response and the video processor's edge
+        enhancement (``geometry.synthetic.sensor.develop``).
+    motion_blur: the exposure as a fraction of the frame interval: each frame is smeared along the image
+        motion since the previous one by this fraction of it (``geometry.synthetic.sensor.motion_blur``).
+    red_balance: the white balance's gain on red relative to green and blue (set by the calibration).
     specular, shininess, sheen, wrap: the glint, its exponent, the broad wet sheen and the Lambert wrap
         (``geometry.synthetic.shading.shade``).
     """
@@ -43,24 +47,54 @@ class Appearance:
     sheen: float = 0.12
     wrap: float = 0.06
     black_level: float = 0.012
+    sharpen: float = 0.0
+    motion_blur: float = 0.0
+    red_balance: float = 1.0
+
+
+#: Per-family ranges (uniform) of the per-seed appearance, tuned so that ``tools/frame_stats.py`` of the
+#: defaults lies inside the envelope of real sinus sequences for every seed (``experiments.frame_realism``).
+APPEARANCE_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "lumen": {
+        "flicker": (0.085, 0.105),
+        "brightness": (0.40, 0.46),
+        "auto_exposure": (0.5, 0.85),
+        "vignetting": (0.05, 0.15),
+        "light_cone": (3.0, 5.0),
+        "gamma": (2.1, 2.2),
+        "noise_std": (0.004, 0.007),
+        "blur_sigma": (0.5, 0.7),
+        "specular": (12.0, 18.0),
+        "shininess": (150.0, 250.0),
+        "sheen": (0.1, 0.2),
+        "wrap": (0.0, 0.12),
+        "black_level": (0.008, 0.01),
+        "sharpen": (0.8, 1.2),
+        "motion_blur": (0.2, 0.45),
+    },
+    "surface": {
+        "flicker": (0.085, 0.105),
+        "brightness": (0.42, 0.48),
+        "auto_exposure": (0.5, 0.85),
+        "vignetting": (0.1, 0.25),
+        "light_cone": (1.0, 3.0),
+        "gamma": (1.7, 1.9),
+        "noise_std": (0.004, 0.007),
+        "blur_sigma": (0.5, 0.7),
+        "specular": (3.0, 5.0),
+        "shininess": (200.0, 350.0),
+        "sheen": (0.05, 0.12),
+        "wrap": (0.0, 0.12),
+        "black_level": (0.008, 0.016),
+        "sharpen": (0.2, 0.5),
+        "motion_blur": (0.2, 0.45),
+    },
+}
 
 
 def sample_appearance(rng: np.random.Generator, scene: str) -> Appearance:
-    """Per-seed appearance spread over the envelope of real sinus sequences (flicker 5-13%, dark 3-7%,
-    specular 0.6-2.8% of pixels)."""
-    brightness = rng.uniform(0.38, 0.47) if scene == "lumen" else rng.uniform(0.40, 0.48)
-    return Appearance(
-        flicker=float(rng.uniform(0.05, 0.12)),
-        brightness=float(brightness),
-        auto_exposure=float(rng.uniform(0.5, 0.85)),
-        vignetting=float(rng.uniform(0.25, 0.45) if scene == "lumen" else rng.uniform(0.2, 0.4)),
-        light_cone=float(rng.uniform(0.0, 2.0) if scene == "lumen" else rng.uniform(5.0, 9.0)),
-        gamma=float(rng.uniform(1.7, 1.9)),
-        noise_std=float(rng.uniform(0.004, 0.008)),
-        blur_sigma=float(rng.uniform(0.5, 0.8)),
-        specular=float(rng.uniform(3.5, 5.5) if scene == "lumen" else rng.uniform(1.5, 2.5)),
-        shininess=float(rng.uniform(40.0, 90.0)),
-        sheen=float(rng.uniform(0.06, 0.2)),
-        wrap=float(rng.uniform(0.0, 0.12)),
-        black_level=float(rng.uniform(0.006, 0.016)),
-    )
+    """Per-seed appearance drawn from :data:`APPEARANCE_RANGES` of the family (``"lumen"`` or
+    ``"surface"``), within the envelope of real sinus sequences (flicker 5-13%, dark 3-7%, specular
+    0.6-2.8% of pixels)."""
+    ranges = APPEARANCE_RANGES["lumen" if scene == "lumen" else "surface"]
+    return Appearance(**{name: float(rng.uniform(lo, hi)) for name, (lo, hi) in ranges.items()})

@@ -2,8 +2,9 @@
 
 :class:`LumenScene` (colon-like): a tube around a smooth helical centreline ``z -> (cx(z), cy(z))`` whose
 radius is a Fourier series in the section angle, ``R(z, theta) = a0 + sum_k a_k cos k theta + b_k sin k
-theta`` (k <= 3), tabulated along z: a slowly varying base radius, a non-circular section and crescent
-haustral folds (radius dips 2.5-4.5 mm half-width) that occlude the wall behind them. ``f = R - rho``
+theta`` (k <= 3), tabulated along z: a slowly varying base radius, a non-circular section and organic
+folds (partial, oblique ridges at irregular spacing, 2.2-5 mm half-width) that occlude the wall behind them.
+The wall at the foot of a fold gets less light (``LumenScene.light_access``). ``f = R - rho``
 (rho: distance to the centreline in the z-plane) is positive inside. Deterministic for a
 ``numpy.random.Generator``.
 """
@@ -46,11 +47,18 @@ class LumenScene:
     texture: TissueTexture
     arc_length: np.ndarray  # T,A float32: wall arc length along z at A section angles (texture u, mm)
     max_range_mm: float = 400.0
+    occlusion: np.ndarray | None = None  # T,A float32: light reaching the wall (0-1) at those angles
 
     def __post_init__(self) -> None:
         # Rows clamp (z), columns wrap (angle) for the bilinear arc-length lookup.
         arc = np.pad(self.arc_length, ((0, 0), (WRAP_PAD, WRAP_PAD)), mode="wrap")
         self._arc_padded = np.ascontiguousarray(np.pad(arc, ((WRAP_PAD, WRAP_PAD), (0, 0)), mode="edge"))
+        self._occlusion_padded = None
+        if self.occlusion is not None:
+            occ = np.pad(self.occlusion, ((0, 0), (WRAP_PAD, WRAP_PAD)), mode="wrap")
+            self._occlusion_padded = np.ascontiguousarray(
+                np.pad(occ, ((WRAP_PAD, WRAP_PAD), (0, 0)), mode="edge"), dtype=np.float32
+            )
         self._coeff_delta = np.diff(self.coeffs, axis=1)
         self._deriv_delta = np.diff(self.derivs, axis=1)
         # Marching reads a 4x finer table by nearest lookup (one gather instead of two plus a blend); the
@@ -160,6 +168,17 @@ class LumenScene:
         row = np.clip((z - self.z0) / self.dz, 0, self.arc_length.shape[0] - 1).astype(np.float32)
         return remap_points(self._arc_padded, col, row), theta * self.radius_ref
 
+    def light_access(self, z: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """How much light reaches wall points at z with section angle cos/sin ``c, s`` (``N``): 1 in the
+        open, less in the crevice at the foot of a fold (the light guide sits a few mm off the lens, so the
+        wall just beside a fold lies in its shadow). Baked into the wall like its texture."""
+        if self._occlusion_padded is None:
+            return np.ones(np.size(z), np.float32)
+        n_angles = self.arc_length.shape[1]
+        col = np.mod(np.arctan2(s, c) * (n_angles / (2 * np.pi)), n_angles).astype(np.float32)
+        row = np.clip((z - self.z0) / self.dz, 0, self.arc_length.shape[0] - 1).astype(np.float32)
+        return remap_points(self._occlusion_padded, col, row)
+
     def ball(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lower estimate of f and the radius of a ball around each point free of wall (every term of the
         marching step bounds the distance in all directions)."""
@@ -192,8 +211,9 @@ def make_lumen_scene(
     """A random colon-like lumen covering world z in ``z_range`` (the camera travels along +z).
 
     Base radius 15-21 mm; a helical centreline (radius of curvature ~70-150 mm, so forward rays meet the
-    outer wall within ~150 mm); crescent haustral folds every 18-35 mm, 2.5-4.5 mm in half-width, that narrow
-    the lumen by 20-38% of its radius but leave at least 9.5 mm from the centreline to the wall.
+    outer wall within ~150 mm); folds every 8-40 mm, 2.2-5 mm in half-width, each over part of the
+    circumference and oblique to the axis (by up to 7 mm), that narrow the lumen by up to 15-40% of its
+    radius but leave at least 9.5 mm from the centreline to the wall.
     """
     z_lo, z_hi = float(z_range[0]), float(z_range[1])
     if z_hi - z_lo < 50:
@@ -222,28 +242,48 @@ def make_lumen_scene(
     r0 = rm * (1.0 + 0.08 * smooth_series(3, 40.0, 160.0))
     h2c, h2s, h3c, h3s = (0.035 * smooth_series(2, 60.0, 200.0) for _ in range(4))
 
-    # Crescent folds: A(z) ((1 - e) + e ((1 + cos(theta - phi)) / 2)^2) expands into harmonics 0..2.
+    # Folds, organic rather than rings: irregular spacing, each a ridge over part of the circumference
+    # (angular profile floor + (1 - floor) ((1 + cos(theta - phi)) / 2)^p), oblique to the axis (its crest
+    # at z = zc + tilt cos(theta - psi)), with its own depth and width; projected onto the section's
+    # harmonics 0..3 at each z and scaled down where it would leave less than inner_min to the centreline.
     a0 = r0.copy()
     a1, b1 = np.zeros_like(z), np.zeros_like(z)
     a2, b2 = r0 * h2c, r0 * h2s
     a3, b3 = r0 * h3c, r0 * h3s
     inner_min = 9.5
-    zc = z_lo + fold_rng.uniform(5.0, 25.0)
+    angles = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    zc = z_lo + fold_rng.uniform(3.0, 20.0)
     while zc < z_hi:
-        half_width = fold_rng.uniform(2.5, 4.5)
+        half_width = fold_rng.uniform(2.2, 5.0)
+        depth_frac, power = fold_rng.uniform(0.15, 0.4), fold_rng.uniform(1.0, 3.0)
+        phi, floor = fold_rng.uniform(0, 2 * np.pi), fold_rng.uniform(0.0, 0.4)
+        tilt, psi = fold_rng.uniform(0.0, 7.0), fold_rng.uniform(0, 2 * np.pi)
+        reach = half_width + tilt
+        near = slice(
+            max(int((zc - reach - z_lo) / dz) - 1, 0), min(int((zc + reach - z_lo) / dz) + 2, z.size)
+        )
         i = int(np.clip(round((zc - z_lo) / dz), 0, z.size - 1))
-        r_section = r0[i] - np.hypot(a2[i], b2[i]) - np.hypot(a3[i], b3[i])  # narrowest, before this fold
-        depth = min(r0[i] * fold_rng.uniform(0.2, 0.38), max(r_section - inner_min, 0.0))
-        near = slice(max(i - int(half_width / dz) - 2, 0), i + int(half_width / dz) + 3)
-        amp = np.zeros_like(z)
-        amp[near] = depth * _bump_profile((z[near] - zc) / half_width)
-        phi, ecc = fold_rng.uniform(0, 2 * np.pi), fold_rng.uniform(0.3, 0.85)
-        a0 -= amp * (1.0 - 5.0 * ecc / 8.0)
-        a1 -= amp * ecc / 2 * np.cos(phi)
-        b1 -= amp * ecc / 2 * np.sin(phi)
-        a2 -= amp * ecc / 8 * np.cos(2 * phi)
-        b2 -= amp * ecc / 8 * np.sin(2 * phi)
-        zc += fold_rng.uniform(18.0, 35.0)
+        crest = zc + tilt * np.cos(angles - psi)
+        profile = floor + (1.0 - floor) * ((1.0 + np.cos(angles - phi)) / 2.0) ** power
+        dip = r0[i] * depth_frac * _bump_profile((z[near, None] - crest[None]) / half_width) * profile[None]
+        harm = np.fft.rfft(dip, axis=1) / angles.size  # R = c0 + sum_k 2 Re(c_k) cos + (-2 Im(c_k)) sin
+        fold = [harm[:, 0].real] + [f for k in (1, 2, 3) for f in (2 * harm[:, k].real, -2 * harm[:, k].imag)]
+        now = [c[near] for c in (a0, a1, b1, a2, b2, a3, b3)]
+
+        lo_s, hi_s = 0.0, 1.0
+
+        def inner(scale: float, now=now, fold=fold) -> float:
+            c = [x - scale * d for x, d in zip(now, fold)]
+            return float((c[0] - sum(np.hypot(c[2 * k - 1], c[2 * k]) for k in (1, 2, 3))).min())
+
+        if inner(1.0) < inner_min:  # the inner radius is concave in the scale: bisect for the largest
+            for _ in range(12):
+                mid = 0.5 * (lo_s + hi_s)
+                lo_s, hi_s = (mid, hi_s) if inner(mid) >= inner_min else (lo_s, mid)
+            hi_s = lo_s
+        for c, d in zip((a0, a1, b1, a2, b2, a3, b3), fold):
+            c[near] -= hi_s * d
+        zc += fold_rng.uniform(8.0, 40.0)
 
     coeffs = np.stack([cx, cy, a0, a1, b1, a2, b2, a3, b3])
     if (
@@ -300,6 +340,11 @@ def lumen_from_profile(
     r_z_at = np.einsum("kt,ka->ta", derivs[2:], np.stack(trig))  # T,64
     speed = np.sqrt(1.0 + r_z_at**2)
     arc = z0 + np.concatenate([np.zeros((1, angles.size)), np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dz, 0)])
+    # Crevices: the wall beside a fold lies deeper than the fold's crest within +-6 mm along z; the deeper,
+    # the less light reaches it.
+    radius_at = np.einsum("kt,ka->ta", coeffs[2:], np.stack(trig))  # T,64
+    valley = radius_at - running_min(radius_at, 2 * int(round(6.0 / dz)) + 1, axis=0)
+    occlusion = np.exp(-0.4 * valley)
 
     v_texels = 1024
     tex = make_tissue_texture(
@@ -308,7 +353,7 @@ def lumen_from_profile(
         (0.1, 2 * np.pi * radius_ref / v_texels),
         texture,
         feature_scale=0.8,
-        base_rgb=(0.80, 0.33, 0.265),
+        base_rgb=(0.84, 0.27, 0.225),
     )
     return LumenScene(
         float(z0),
@@ -320,6 +365,7 @@ def lumen_from_profile(
         float(radius_ref),
         tex,
         arc.astype(np.float32),
+        occlusion=occlusion.astype(np.float32),
     )
 
 

@@ -23,8 +23,17 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .appearance import Appearance, sample_appearance
+from .calibration import CALIBRATION_FRAMES, calibrate, draw_targets
 from .lumen import make_lumen_scene
-from .sensor import circular_fov_mask, develop, pinhole_intrinsics, vignetting_map
+from .sensor import (
+    circular_fov_mask,
+    develop,
+    develop_adaptive,
+    motion_blur,
+    motion_displacement,
+    pinhole_intrinsics,
+    vignetting_map,
+)
 from .shading import shade
 from .surface import make_surface_scene
 from .tracing import camera_rays, trace
@@ -94,11 +103,14 @@ def _plan(scene_name: str, frames: int, seed: int, texture: str, appearance: App
     """Scene, poses, appearance and flicker factors of a sequence (all from the seed)."""
     # The family is part of the entropy, so lumen and surface sequences of one seed differ in every respect.
     family = SCENES.index(scene_name)
-    scene_ss, traj_ss, look_ss, flicker_ss = np.random.SeedSequence([seed, family]).spawn(4)
+    scene_ss, traj_ss, look_ss, flicker_ss, target_ss = np.random.SeedSequence([seed, family]).spawn(5)
     speed_ss, path_ss = traj_ss.spawn(2)  # the speed profile draws more numbers for longer sequences
     speed_rng, traj_rng = np.random.default_rng(speed_ss), np.random.default_rng(path_ss)
     mean_speed = speed_rng.uniform(1.0, 2.4) if scene_name == "lumen" else speed_rng.uniform(1.0, 2.6)
-    steps = speed_profile(speed_rng, frames, mean_speed)
+    # Poses beyond the last frame: frame 0's motion blur reads the motion toward frame 1 and the camera's
+    # calibration the first CALIBRATION_FRAMES poses (a shorter sequence stays the prefix of a longer one,
+    # as the speed profile is).
+    steps = speed_profile(speed_rng, max(frames, CALIBRATION_FRAMES) + 1, mean_speed)
     progress = np.concatenate([[0.0], np.cumsum(steps)[:-1]])
     if scene_name == "lumen":
         # The tube must reach ~200 mm beyond the last camera; rounded so nearby lengths share a scene.
@@ -114,15 +126,17 @@ def _plan(scene_name: str, frames: int, seed: int, texture: str, appearance: App
         else sample_appearance(np.random.default_rng(look_ss), scene_name)
     )
     look = replace(look, **overrides) if overrides else look
+    targets = None if appearance is not None else draw_targets(np.random.default_rng(target_ss))
     # Flicker: half frame-to-frame jitter, half slow hunting (AR(1), 0.8), scaled to the requested std.
     frng = np.random.default_rng(flicker_ss)
-    jitter, slow = np.zeros(frames), np.zeros(frames)
-    for i in range(frames):  # frame by frame, so a shorter sequence gets the same first factors
+    n_flicker = max(frames, CALIBRATION_FRAMES)  # the calibration's preview reads them too
+    jitter, slow = np.zeros(n_flicker), np.zeros(n_flicker)
+    for i in range(n_flicker):  # frame by frame, so a shorter sequence gets the same first factors
         jitter[i] = frng.standard_normal()
         slow[i] = (0.8 * slow[i - 1] if i else 0.0) + 0.6 * frng.standard_normal()
     flick = (jitter + slow) / math.sqrt(2.0)
     flick = np.clip(flick, -2.5, 2.5) * look.flicker
-    return scene, poses, look, 1.0 + flick
+    return scene, poses, look, 1.0 + flick, targets
 
 
 def iter_frames(
@@ -142,9 +156,12 @@ def iter_frames(
     """
     _check_args(scene, frames, size, texture)
     width, height = int(size[0]), int(size[1])
-    sc, poses, look, flicker = _plan(
+    sc, poses, look, flicker, targets = _plan(
         scene, int(frames), int(seed), texture, appearance, **appearance_overrides
     )
+    if targets is not None:  # sampled appearance: the camera adapts to the scene (calibration.py)
+        fixed = tuple(appearance_overrides)
+        look = calibrate(sc, poses, size, hfov_deg, fov_mask, look, targets, fixed, flicker)
     K = pinhole_intrinsics(width, height, hfov_deg)
     mask = circular_fov_mask(width, height) if fov_mask else None
     rays = camera_rays(K, width, height)
@@ -154,14 +171,18 @@ def iter_frames(
     meter[::4, ::4] = True
     if mask is not None:
         meter &= mask
-    state = {"reference": None}
+    state = {"reference": None, "sharpen": None}
+    adaptive = targets is not None and "sharpen" not in appearance_overrides
 
     def frames_iter() -> Iterator[RenderedFrame]:
-        for i, T in enumerate(poses):
+        for i in range(int(frames)):
+            T = poses[i]
             hits = trace(sc, K, T, width, height, rays, pixel_mask=mask)
             radiance = shade(
                 hits, wrap=look.wrap, specular=look.specular, shininess=look.shininess, sheen=look.sheen
             )
+            if look.red_balance != 1.0:
+                radiance[..., 0] *= np.float32(look.red_balance)
             metered = radiance[meter]
             lum = (0.3 * metered[:, 0] + 0.59 * metered[:, 1] + 0.11 * metered[:, 2]) * vignette[meter]
             # Display brightness scales as gain^(1/gamma): find the gain that meets the set-point, blend it
@@ -177,18 +198,22 @@ def iter_frames(
                 )
                 * flicker[i] ** look.gamma
             )
-            image = develop(
-                radiance,
-                gain,
-                vignette,
-                look.gamma,
-                look.noise_std,
-                look.blur_sigma,
-                np.random.default_rng([int(seed), i]),
-                mask,
-                look.black_level,
-            )
             depth = hits.depth_map()
+            # Motion blur along the image motion since the previous frame (frame 0: the motion toward
+            # frame 1, reversed); pauses stay sharp. Capped at 1.2% of the width.
+            # ``earlier_from_camera`` for frame 0 is the inverse of its motion to frame 1: inv(T0) T1.
+            earlier_from_camera = np.linalg.inv(poses[i - 1]) @ T if i else np.linalg.inv(T) @ poses[1]
+            if look.motion_blur > 0:
+                shift = motion_displacement(depth, K, earlier_from_camera, rays)
+                radiance = motion_blur(radiance, shift, look.motion_blur, 0.012 * width)
+
+            args = (radiance, gain, vignette, look.gamma, look.noise_std, look.blur_sigma)
+            args += (np.random.default_rng([int(seed), i]), mask, look.black_level)
+            if adaptive:
+                # Adaptive edge enhancement toward the sequence's target flat share (calibration.py).
+                image, state["sharpen"] = develop_adaptive(*args, targets["flat"], state["sharpen"])
+            else:
+                image = develop(*args, look.sharpen)
             albedo = hits.albedo_map()
             if mask is not None:
                 depth = np.where(mask, depth, 0.0).astype(np.float32)

@@ -30,6 +30,14 @@ class SurfaceScene:
     max_slope: float
     texture: TissueTexture
     max_range_mm: float = 600.0
+    occlusion: PeriodicGrid | None = None  # light reaching crevices, 0-1, multiplies the albedo
+
+    def light_access(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """How much light reaches the surface at X, Y ``N`` (1 in the open, less in crevices), baked into the
+        surface like its texture (the light guide sits a few mm off the lens, so crevices lie in shadow)."""
+        if self.occlusion is None:
+            return np.ones(np.size(x), np.float32)
+        return self.occlusion.sample(x, y)
 
     def surface(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """S, dS/dX, dS/dY ``N,3`` at X, Y ``N``."""
@@ -89,10 +97,10 @@ class SurfaceScene:
 
 def make_surface_scene(rng: np.random.Generator, texture: str = "endoscopic") -> SurfaceScene:
     """A random tissue surface, periodic over 409.6 mm: smooth bumps (4 mm std at 60-200 mm wavelengths,
-    0.4 mm at 15-40 mm) and rounded lobes 8-14 mm high whose edges (a few mm wide) occlude."""
+    0.15 mm at 15-40 mm) and rounded lobes 8-14 mm high whose edges (a few mm wide) occlude."""
     n, texel = 1024, 0.4
     shape, tex_mm = (n, n), (texel, texel)
-    s = 4.0 * spectral_noise(rng, shape, tex_mm, (60.0, 200.0)) + 0.4 * spectral_noise(
+    s = 4.0 * spectral_noise(rng, shape, tex_mm, (60.0, 200.0)) + 0.15 * spectral_noise(
         rng, shape, tex_mm, (15.0, 40.0)
     )
     # Lobes: rounded plateaus (a sigmoid of coarse noise) that rise toward the camera and occlude the
@@ -125,6 +133,9 @@ def surface_from_height(
     low = np.fft.irfft2(spec * np.exp(-2 * np.pi**2 * (fu**2 + fv**2) * 15.0**2), s=shape).astype(np.float32)
     s = s.astype(np.float32)
     slope = np.sqrt(sx**2 + sy**2)
+    # Crevices: where the surface lies deeper than its 15 mm mean (a valley at the foot of a lobe) less of
+    # the light reaches it.
+    occlusion = np.exp(-0.25 * np.maximum(s - low, 0.0)).astype(np.float32)
     win = 2 * int(np.ceil(LOCAL_WINDOW_MM / texel_mm)) + 5  # covers +-window plus interpolation
     slope_local = running_max(running_max(slope, win, 0, "wrap"), win, 1, "wrap") * 1.02 + 1e-4
     max_slope = float(slope.max() * 1.02) + 1e-4
@@ -144,6 +155,7 @@ def surface_from_height(
         float(s.min()) - 0.05,
         max_slope,
         tex,
+        occlusion=PeriodicGrid.from_array(occlusion, tex_mm),
     )
 
 

@@ -161,9 +161,9 @@ def make_tissue_texture(
     feature_scale: float = 1.0,
     base_rgb: tuple[float, float, float] = (0.80, 0.317, 0.257),
 ) -> TissueTexture:
-    """Procedural mucosa: warm pink-red albedo with low-contrast mottling, large homogeneous areas and thin
-    dark-red vessel networks (zero-crossing ridges of band-passed noise, two scales, present only in
-    patches), plus bump slopes and wetness. ``strength="strong"`` adds high-contrast multi-scale blotches so
+    """Procedural mucosa: warm pink-red albedo with large paler and redder areas, a faint mottle and stipple,
+    and thin dark-red vessels (zero-crossing ridges of band-passed noise, a finer scale branching off
+    near the larger, present only in patches), plus gentle bump slopes and wetness. ``strength="strong"`` adds high-contrast multi-scale blotches so
     that SIFT finds and matches features.
 
     Args: shape ``(h, w)`` texels (both divisible by ``2**(levels-1)``); texel_mm (u, v) size in mm;
@@ -179,28 +179,39 @@ def make_tissue_texture(
     def noise(band):
         return spectral_noise(rng, shape, texel_mm, (band[0] * feature_scale, band[1] * feature_scale))
 
-    # Base colour varies a little per scene (hue and saturation of the mucosa).
+    # Base colour varies a little per scene (hue and saturation of the mucosa). Large-scale tone: paler,
+    # less saturated mucosa over bone and cartilage against redder, better perfused areas, tens of mm wide.
     base = np.array(base_rgb, np.float32) * rng.uniform(0.985, 1.015, 3).astype(np.float32)
-    mottle = noise((4.0, 25.0))
-    hue = noise((8.0, 40.0))
-    albedo = base[None, None, :] * (1.0 + 0.1 * mottle)[..., None]
-    albedo[..., 1] *= 1.0 + 0.06 * hue
-    albedo[..., 2] *= 1.0 + 0.08 * hue
+    tone = noise((25.0, 100.0))
+    pale = _smoothstep(tone, -0.4, 1.4)[..., None]
+    pale_rgb = base * np.array([1.03, 1.22, 1.24], np.float32)  # pink-white, still red-dominant
+    albedo = base[None, None, :] * (1.0 - pale) + pale_rgb[None, None, :] * pale
+    # Low-contrast mottling and a fine stipple (the mucosa's glands), far weaker than the shading.
+    albedo *= (1.0 + 0.035 * noise((5.0, 25.0)) + 0.06 * noise((0.6, 2.5)))[..., None]
+    hue = noise((10.0, 40.0))
+    albedo[..., 1] *= 1.0 + 0.04 * hue
+    albedo[..., 2] *= 1.0 + 0.05 * hue
 
     # Vessels: distance to the zero set of band-passed noise ~ |n| / |grad n|; a Gaussian profile of that
-    # distance draws curved lines of a physical width. Patches (smoothstep of coarse noise) keep large areas
-    # homogeneous.
-    vessels = np.zeros(shape, np.float32)
-    for band, width_mm, contrast, coverage in (((10.0, 40.0), 0.2, 0.5, 0.4), ((3.0, 10.0), 0.1, 0.3, 0.25)):
-        n = noise(band)
-        nu, nv = _periodic_gradient(n, texel_mm)
-        dist = np.abs(n) / np.sqrt(nu**2 + nv**2 + 1e-6)
-        patch_noise = noise((15.0, 60.0))
-        patch = _smoothstep(patch_noise, 1.0 - 2.0 * coverage, 1.4 - 2.0 * coverage)
-        width = feature_scale * width_mm * (1.0 + 0.3 * np.tanh(patch_noise))
-        line = np.exp(-0.5 * (dist / width) ** 2)
-        vessels = np.maximum(vessels, contrast * patch * line)
-    vessel_tint = np.array([0.35, 0.75, 0.65], np.float32)  # vessels darken green/blue most: dark red
+    # distance draws curved lines of a physical width. Larger vessels run in patches (smoothstep of coarse
+    # noise) that keep large areas free of them; thinner ones branch off near them (a second, finer zero
+    # set, kept within a few mm of the larger vessels), so they read as a tree rather than loose curves.
+    # Thin, dark red, sparser on the pale mucosa.
+    red_area = 1.0 - 0.5 * pale[..., 0]
+    n = noise((12.0, 45.0))
+    nu, nv = _periodic_gradient(n, texel_mm)
+    dist_main = np.abs(n) / np.sqrt(nu**2 + nv**2 + 1e-6)
+    patch_noise = noise((10.0, 50.0))
+    patch = _smoothstep(patch_noise, 0.0, 0.7) * red_area
+    width = feature_scale * 0.08 * (1.0 + 0.4 * np.tanh(patch_noise))
+    vessels = 0.55 * patch * np.exp(-0.5 * (dist_main / width) ** 2)
+    n = noise((2.5, 9.0))
+    nu, nv = _periodic_gradient(n, texel_mm)
+    dist = np.abs(n) / np.sqrt(nu**2 + nv**2 + 1e-6)
+    near_main = np.exp(-0.5 * (dist_main / (3.0 * feature_scale)) ** 2)
+    fine = 0.4 * patch * near_main * np.exp(-0.5 * (dist / (0.045 * feature_scale)) ** 2)
+    vessels = np.maximum(vessels, fine)
+    vessel_tint = np.array([0.3, 0.75, 0.65], np.float32)  # vessels darken green/blue most: dark red
     albedo *= 1.0 - vessels[..., None] * vessel_tint[None, None, :]
 
     if strength == "strong":
@@ -210,10 +221,12 @@ def make_tissue_texture(
         albedo[..., 1] *= 1.0 + 0.25 * np.tanh(tint)
         albedo[..., 2] *= 1.0 - 0.2 * np.tanh(tint)
 
-    # Fine bumps (mucosal relief) for specular glints, and wet/dry patches.
-    bu, bv = _periodic_gradient(noise((3.0, 10.0)), texel_mm)
-    slope_scale = 0.025 / feature_scale / max(float(np.sqrt((bu**2 + bv**2).mean())), 1e-9)
-    wet = 0.15 + 0.85 * _smoothstep(noise((4.0, 16.0)), 0.3, 1.5)
+    # Gentle relief of the wet film (a few mm, a small slope): it breaks the highlights on smooth tissue
+    # into a few irregular blobs instead of perfect ellipses, without the glitter of fine bumps. Wetness is
+    # high almost everywhere, with a few drier patches.
+    bu, bv = _periodic_gradient(noise((6.0, 24.0)), texel_mm)
+    slope_scale = 0.03 / feature_scale / max(float(np.sqrt((bu**2 + bv**2).mean())), 1e-9)
+    wet = 0.5 + 0.5 * _smoothstep(noise((10.0, 40.0)), -0.8, 0.8)
     detail = np.stack([slope_scale * bu, slope_scale * bv, wet], -1).astype(np.float32)
     albedo = np.clip(albedo, 0.0, 1.0).astype(np.float32)
 

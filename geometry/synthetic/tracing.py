@@ -167,5 +167,9 @@ def trace(
     cos_view = np.clip(-row_dot(nrm, dirs[idx]), 0.15, 1.0)
     footprint = th / f / np.sqrt(cos_view)
     alb, det = scene.texture.sample(u.astype(np.float32), v.astype(np.float32), footprint.astype(np.float32))
+    if isinstance(scene, LumenScene):
+        alb = alb * scene.light_access(p[:, 2], c, s)[:, None]
+    else:
+        alb = alb * scene.light_access(p[:, 0], p[:, 1])[:, None]
 
     return SurfaceHits(width, height, hit, depth, idx, th, dirs[idx], nrm, tu, tv, alb, det)

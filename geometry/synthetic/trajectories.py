@@ -67,7 +67,7 @@ def lumen_trajectory(rng: np.random.Generator, scene: LumenScene, progress: np.n
     mm of z): small lateral offsets (<= 1.5 mm), looking at the centreline 30-50 mm ahead with yaw/pitch
     offsets of up to 18 degrees and a slow roll. The pose is a function of progress, so pauses are exact."""
     offset_x, offset_y = _wave(rng, 1.5, 40, 120), _wave(rng, 1.5, 40, 120)
-    yaw, pitch = _wave(rng, math.radians(18), 60, 160), _wave(rng, math.radians(18), 60, 160)
+    yaw, pitch = _wave(rng, math.radians(30), 60, 160), _wave(rng, math.radians(30), 60, 160)
     roll0, roll = rng.uniform(0, 2 * np.pi), _wave(rng, math.radians(30), 150, 400)
     look_ahead = rng.uniform(30.0, 50.0)
     poses = np.tile(np.eye(4), (len(progress), 1, 1))

@@ -22,7 +22,10 @@ def _angles(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:
 
 @pytest.mark.parametrize("scene", ["lumen", "surface"])
 def test_recovers_rendered_motion_direction_and_rotation(scene):
-    seq = render_sequence(scene=scene, frames=24, size=(128, 96), seed=1000)
+    # The realistic default surface (smooth wet tissue, near-planar) passes the trust checks in 1 of 11
+    # pairs, rightly; the textured variant tests the geometry.
+    texture = "strong" if scene == "surface" else "endoscopic"
+    seq = render_sequence(scene=scene, frames=24, size=(128, 96), seed=1000, texture=texture)
     T = seq.world_from_camera
     rot_errors, dir_errors = [], []
     for a in range(len(seq.images) - 3):
@@ -149,8 +152,11 @@ def test_fitted_priors_trust_only_valid_pairs_with_a_positive_length():
 
 
 def test_translation_length_of_rendered_pairs_with_the_true_depth():
-    """The pose's own correspondences, the true depth and the estimated direction give the true length."""
-    seq = render_sequence(scene="lumen", frames=24, size=(128, 96), seed=1000)
+    """The pose's own correspondences, the true depth and the estimated direction give the true length.
+
+    Without motion blur: blur along the motion shortens the flow, and the length with it (median ratio 0.89
+    with the default blur, 0.95 without)."""
+    seq = render_sequence(scene="lumen", frames=24, size=(128, 96), seed=1000, motion_blur=0.0)
     T, K = seq.world_from_camera, torch.from_numpy(seq.K).float()[None]
     ratios = []
     for a in range(0, len(seq.images) - 3, 2):
