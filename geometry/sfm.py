@@ -32,6 +32,7 @@ __all__ = [
     "SfmError",
     "SfmResult",
     "run_colmap",
+    "saturation_mask",
     "write_colmap_model",
     "read_colmap_model",
 ]
@@ -41,6 +42,7 @@ logger = logging.getLogger(__name__)
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 # Camera models that run_colmap self-calibrates (K=None): their K is calibration_matrix() of f, cx, cy.
 SELF_CALIBRATION_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
+SATURATION_LEVEL = 235  # 8-bit: a pixel with every channel at or above this is a specular highlight
 
 
 class SfmError(RuntimeError):
@@ -127,12 +129,25 @@ def _K_of_camera(camera: pycolmap.Camera) -> np.ndarray:
     return K
 
 
+def saturation_mask(image: np.ndarray, level: int = SATURATION_LEVEL, grow: int = 3) -> np.ndarray:
+    """``H,W`` bool, False on the saturated pixels of an RGB uint8 frame (every channel >= ``level``) and
+    ``grow`` pixels around them (the highlight's bright halo), True elsewhere."""
+    saturated = (np.asarray(image) >= level).all(axis=2).astype(np.uint8)
+    if grow > 0:
+        saturated = cv2.dilate(saturated, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1,) * 2))
+    return saturated == 0
+
+
 def _prepare_images(
-    images: Iterable[np.ndarray] | str | os.PathLike, work_dir: Path, image_names: Sequence[str] | None
+    images: Iterable[np.ndarray] | str | os.PathLike,
+    work_dir: Path,
+    image_names: Sequence[str] | None,
+    mask_saturated: bool = False,
 ) -> tuple[Path, list[str], tuple[int, int]]:
     """The image folder COLMAP reads, the frame names in order, and the image size (W, H).
 
-    Frames given as arrays are written one at a time as they come, so a generator keeps memory bounded.
+    Frames given as arrays are written one at a time as they come, so a generator keeps memory bounded; with
+    ``mask_saturated`` each gets its :func:`saturation_mask` as ``work_dir/masks/NAME.png``.
     """
     if isinstance(images, (str, os.PathLike)):
         folder = Path(images)
@@ -151,6 +166,8 @@ def _prepare_images(
     given_names = list(image_names) if image_names is not None else None
     folder = work_dir / "images"
     folder.mkdir(parents=True, exist_ok=True)
+    if mask_saturated:
+        (work_dir / "masks").mkdir(exist_ok=True)
     names: list[str] = []
     h = w = 0
     count = 0
@@ -165,6 +182,8 @@ def _prepare_images(
             continue  # too few names: counted, reported below
         name = given_names[i] if given_names is not None else f"{i:06d}.png"
         cv2.imwrite(str(folder / name), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+        if mask_saturated:
+            cv2.imwrite(str(work_dir / "masks" / f"{name}.png"), saturation_mask(im).astype(np.uint8) * 255)
         names.append(name)
     if count == 0:
         raise ValueError("no images given")
@@ -205,10 +224,12 @@ def _why_nothing_registered(
 
 @contextmanager
 def _quiet_colmap(quiet: bool) -> Iterator[None]:
-    """Hide COLMAP's glog INFO lines (hundreds per run) while inside, then restore the level."""
+    """Hide COLMAP's glog lines (hundreds per run) while inside, then restore the level."""
     previous = pycolmap.logging.minloglevel
     if quiet:
-        pycolmap.logging.minloglevel = 1  # glog: 0 INFO, 1 WARNING
+        # glog: 0 INFO, 1 WARNING, 2 ERROR, 3 FATAL. A failure is reported by SfmError with a diagnosis, so
+        # COLMAP's own warning and error lines would only repeat it in the user's terminal.
+        pycolmap.logging.minloglevel = 3
     try:
         yield
     finally:
@@ -252,6 +273,7 @@ def run_colmap(
     seed: int = 0,
     verbose: bool = False,
     camera_model: str | None = None,
+    mask_saturated: bool = False,
 ) -> SfmResult:
     """Reconstruct a sequence with COLMAP (SIFT, sequential matching, incremental mapping).
 
@@ -263,11 +285,13 @@ def run_colmap(
     and bundle adjustment refines the focal length and distortion but not the principal point; the result's
     K, camera_params and extra_params hold the estimate. camera_model must be None or PINHOLE when K is
     given. mask: optional ``H,W`` field of view
-    (nonzero = use); features outside it are ignored. overlap: each frame is matched with the next
+    (nonzero = use); features outside it are ignored. mask_saturated: also ignore features on and next to
+    saturated pixels (specular highlights move with the light, not with the tissue; :func:`saturation_mask`),
+    with one mask per frame (frames given as arrays only). overlap: each frame is matched with the next
     ``overlap`` frames. min_model_size: smallest accepted model (default min(10, N // 2, at least 3)).
     init_min_tri_angle: COLMAP's minimum triangulation angle of the initial pair (degrees, default 16).
     The database, and the model as ``work_dir/sparse/0``, are written in ``work_dir``. COLMAP's own (glog)
-    messages below warnings are hidden unless ``verbose``.
+    messages are hidden unless ``verbose``.
 
     When COLMAP makes several models, the one with the most registered frames is returned. Raises SfmError
     with a diagnosis when no frame is registered.
@@ -291,7 +315,9 @@ def run_colmap(
     work_dir = Path(work_dir)
     with _quiet_colmap(not verbose):
         work_dir.mkdir(parents=True, exist_ok=True)
-        image_dir, names, (w, h) = _prepare_images(images, work_dir, image_names)
+        if mask_saturated and isinstance(images, (str, os.PathLike)):
+            raise ValueError("mask_saturated needs the frames as arrays, not a folder")
+        image_dir, names, (w, h) = _prepare_images(images, work_dir, image_names, mask_saturated)
         n = len(names)
         database_path = work_dir / "database.db"
         for stale in (database_path, work_dir / "database.db-wal", work_dir / "database.db-shm"):
@@ -306,9 +332,16 @@ def run_colmap(
             mask = np.asarray(mask)
             if mask.shape[:2] != (h, w):
                 raise ValueError(f"mask must be {(h, w)}, got {mask.shape}")
-            mask_path = work_dir / "camera_mask.png"
-            cv2.imwrite(str(mask_path), np.where(mask.astype(bool), 255, 0).astype(np.uint8))
-            reader.camera_mask_path = str(mask_path)  # COLMAP: features on black mask pixels are dropped
+            if mask_saturated:  # one mask per frame: the field of view and the frame's highlights
+                for name in names:
+                    path = work_dir / "masks" / f"{name}.png"
+                    cv2.imwrite(str(path), np.where(mask.astype(bool), cv2.imread(str(path), 0), 0))
+            else:
+                mask_path = work_dir / "camera_mask.png"
+                cv2.imwrite(str(mask_path), np.where(mask.astype(bool), 255, 0).astype(np.uint8))
+                reader.camera_mask_path = str(mask_path)  # COLMAP: features on black mask pixels are dropped
+        if mask_saturated:
+            reader.mask_path = str(work_dir / "masks")  # COLMAP reads masks/NAME.png for image NAME
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = num_threads
         extraction.sift.max_num_features = max_num_features

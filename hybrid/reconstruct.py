@@ -1,7 +1,8 @@
 """``python -m hybrid.reconstruct SEQUENCE``: depth maps, camera poses, a point cloud and a COLMAP model.
 
     python -m hybrid.reconstruct SEQUENCE [--checkpoint CKPT] [--views V] [--lookup K|parallax] [--frames N] [--out DIR]
-        [--refine | --no-refine] [--size WxH] [--estimate-intrinsics] [--device {cpu,cuda,mps}] [--overwrite]
+        [--refine | --no-refine] [--size WxH] [--estimate-intrinsics] [--adapt [STEPS]] [--adapt-teacher CKPT]
+        [--device {cpu,cuda,mps}] [--overwrite]
 
 What it writes and how: ``hybrid.reconstruction.pipeline``.
 """
@@ -14,12 +15,14 @@ from pathlib import Path
 
 from hybrid.cli import lookup_argument, run_command, setup_logging, size_argument
 from hybrid.reconstruction.pipeline import (
+    DEFAULT_ADAPT_STEPS,
     DEFAULT_LOOKUP,
     DEFAULT_VIEWS,
     REFINE_DEFAULT,
     ReconstructOptions,
     reconstruct,
 )
+from hybrid.training.adapt import ADAPT_OVERRIDES
 from learning.inference import LOOKUP_BUFFER, MIN_SWEEP_PX
 
 EXAMPLES = """examples:
@@ -27,6 +30,7 @@ EXAMPLES = """examples:
   python -m hybrid.reconstruct seq/ --checkpoint student.pt --views 5 --frames 100 --out seq_rec
   python -m hybrid.reconstruct clip.mp4 --checkpoint student.pt --estimate-intrinsics --refine
   python -m hybrid.reconstruct clip.mp4 --checkpoint runs/cpu/checkpoints/teacher.pt --out clip_teacher
+  python -m hybrid.reconstruct clip.mp4 --checkpoint runs/cpu/checkpoints/student.pt --adapt 300
 """
 
 
@@ -98,6 +102,31 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="without intrinsics.txt: estimate K by COLMAP self-calibration and say how sure it is",
     )
+    p.add_argument(
+        "--adapt",
+        type=int,
+        nargs="?",
+        const=DEFAULT_ADAPT_STEPS,
+        metavar="STEPS",
+        help="first fine-tune the student on this sequence alone, self-supervised (no ground truth), for STEPS "
+        f"steps (default {DEFAULT_ADAPT_STEPS}); the adapted weights go to OUT/adapt/student.pt and the report "
+        "shows the photometric error before and after",
+    )
+    p.add_argument(
+        "--adapt-teacher",
+        type=Path,
+        metavar="CKPT",
+        help="the teacher for the adaptation's cross-teaching (default: the run's own, found beside the "
+        "checkpoint; without one that term is off)",
+    )
+    p.add_argument(
+        "--adapt-set",
+        dest="adapt_overrides",
+        action="append",
+        metavar="KEY=VALUE",
+        help="a config key for the adaptation, e.g. loss.cross_teaching=1 (repeatable; replaces the default "
+        f"{' '.join(ADAPT_OVERRIDES)})",
+    )
     p.add_argument("--device", choices=["cpu", "cuda", "mps"], help="default: cuda, then mps, then cpu")
     p.add_argument(
         "--overwrite",
@@ -121,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
         max_frames=args.frames,
         size=args.size,
         estimate_intrinsics=args.estimate_intrinsics,
+        adapt=args.adapt,
+        adapt_teacher=args.adapt_teacher,
+        adapt_overrides=args.adapt_overrides,
         device=args.device,
         overwrite=args.overwrite,
         progress=not args.quiet,
@@ -130,6 +162,13 @@ def main(argv: list[str] | None = None) -> int:
         info = reconstruct(opts)
         fps = info["fps"]
         print(f"wrote {info['out']}")
+        if info.get("adaptation"):
+            a = info["adaptation"]
+            print(
+                f"adapted for {a['steps']} steps in {a['seconds']:.0f} s: photometric error "
+                f"{a['photometric_before']:.4f} -> {a['photometric_after']:.4f} "
+                f"({100 * a['photometric_change']:+.1f}%), weights in {Path(info['out']) / a['checkpoint']}"
+            )
         print(
             f"{info['num_frames']} frames in {info['timings']['wall']:.1f} s: {fps['total']:.2f} frames/s "
             f"overall, {fps['network']:.2f} frames/s network only ({info['device']})"

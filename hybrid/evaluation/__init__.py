@@ -29,8 +29,9 @@ Point clouds (dense depth and poses): the predicted cloud against the cloud fuse
 aligned by the trajectories' Sim(3), with the trajectory's scale and with the median depth scale.
 
 Sparse SfM ground truth (the sinus folder: SfM poses and points in SfM units, no dense depth): depth
-agreement at the SfM points seen in each frame after per-frame median scaling, and the pose metrics
-against the SfM poses.
+agreement at the SfM points seen in each frame after per-frame median scaling, beside constant depth on the
+same points (the baseline any depth map must beat), and the pose metrics against the SfM poses; with
+``--colmap``, pycolmap's trajectory against the same SfM poses on the same frames and intrinsics.
 
 COLMAP check: pycolmap reconstructs the same frames with the known intrinsics; the network's trajectory ATE
 against COLMAP's (Sim(3)), depth agreement at COLMAP's points, and COLMAP's own distance from the ground

@@ -13,6 +13,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from hybrid.errors import EvaluationError
 from hybrid.evaluation.cloud import cloud_metrics
 from hybrid.evaluation.colmap import colmap_check
@@ -104,6 +106,10 @@ def evaluate(opts: EvaluateOptions) -> dict:
         points = sfm_points(gt)
         try:
             metrics["sfm_depth"] = sparse_scores(rec.depth, points)
+            # The baseline a depth map must beat: one depth everywhere it predicts (after median scaling).
+            metrics["sfm_depth_constant"] = sparse_scores(
+                lambda i: (rec.depth(i) > 0).astype(np.float32), points
+            )
         except ValueError as e:
             notes.append(f"depth agreement at the SfM points not computed: {e}")
 

@@ -62,6 +62,11 @@ def add_metrics_section(rep: HtmlReport, m: dict, recon_dir: Path) -> None:
     if "sfm_depth" in m:
         d = m["sfm_depth"]
         depth_rows.append(["at SfM points", d.get("n_frames")] + [c for k in keys for c in _ci(d.get(k))])
+    if "sfm_depth_constant" in m:
+        d = m["sfm_depth_constant"]
+        depth_rows.append(
+            ["constant depth, same points", d.get("n_frames")] + [c for k in keys for c in _ci(d.get(k))]
+        )
     if "colmap" in m and "depth_agreement" in m["colmap"]:
         d = m["colmap"]["depth_agreement"]
         depth_rows.append(["at COLMAP points", d.get("n_frames")] + [c for k in keys for c in _ci(d.get(k))])

@@ -82,6 +82,9 @@ def format_metrics(m: dict) -> str:
         rows[name], frames[name] = m, str(m["n_frames"])
     if "sfm_depth" in m:
         rows["at SfM points"], frames["at SfM points"] = m["sfm_depth"], str(m["sfm_depth"]["n_frames"])
+    if "sfm_depth_constant" in m:
+        name = "  constant depth, same points"
+        rows[name], frames[name] = m["sfm_depth_constant"], str(m["sfm_depth_constant"]["n_frames"])
     for r in m["sweep"]["results"]:
         name = f"V={r['V']} ({r['kind']})"
         rows[name], frames[name] = r, str(r["n_frames"])

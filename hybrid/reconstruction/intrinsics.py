@@ -1,4 +1,10 @@
-"""Camera intrinsics of a sequence that has none: COLMAP self-calibration."""
+"""Camera intrinsics of a sequence that has none: COLMAP self-calibration, or a documented prior when it fails.
+
+The prior (:data:`PRIOR_HFOV_DEG`): the field of view's width (the mask's bounding box, or the frame) spans
+80 degrees, square pixels, the principal point at the field of view's centre. Rigid sinus endoscopes and
+laparoscopes see 70-90 degrees (the real sinus sequence in ``shared/``: 75 degrees across its round view); a
+wrong focal length scales depth and bends the trajectory, so it is used with a warning and never silently.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +21,13 @@ from geometry.sfm import SfmError, run_colmap
 from hybrid.data.sequence import Sequence
 from hybrid.errors import ReconstructionError
 
-__all__ = ["estimate_intrinsics", "MEASURED_ACCURACY", "PLAUSIBLE_HFOV_DEG"]
+__all__ = [
+    "estimate_intrinsics",
+    "prior_intrinsics",
+    "MEASURED_ACCURACY",
+    "PLAUSIBLE_HFOV_DEG",
+    "PRIOR_HFOV_DEG",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -28,6 +40,19 @@ MEASURED_ACCURACY = (
     "sinus frames, whose camera barely moves, it was 6 times too long"
 )
 PLAUSIBLE_HFOV_DEG = (45.0, 150.0)  # endoscopes see 70-140 degrees; outside this the estimate is suspect
+PRIOR_HFOV_DEG = 80.0  # the fallback: the field of view's width spans this many degrees
+
+
+def prior_intrinsics(seq: Sequence, hfov_deg: float = PRIOR_HFOV_DEG) -> np.ndarray:
+    """K of the prior: the width of the field of view (the mask's bounding box, or the whole frame) spans
+    ``hfov_deg`` degrees; square pixels; principal point at the centre of that box."""
+    H, W = seq.size
+    x0, y0, w, h = 0, 0, W, H
+    if seq.mask is not None and seq.mask.any():
+        ys, xs = np.nonzero(seq.mask)
+        x0, y0, w, h = xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
+    f = (w / 2) / math.tan(math.radians(hfov_deg) / 2)
+    return np.array([[f, 0.0, x0 + (w - 1) / 2], [0.0, f, y0 + (h - 1) / 2], [0.0, 0.0, 1.0]])
 
 
 def estimate_intrinsics(
@@ -38,6 +63,7 @@ def estimate_intrinsics(
     max_size: int = 1024,
     num_threads: int = 2,
     seed: int = 0,
+    fallback: bool = True,
 ) -> tuple[np.ndarray, dict]:
     """Estimate K by COLMAP self-calibration: SIFT, sequential matching and incremental mapping with the focal
     length (and the radial term of SIMPLE_RADIAL) refined by bundle adjustment; principal point fixed at the
@@ -50,8 +76,12 @@ def estimate_intrinsics(
 
     At most ``max_frames`` frames (evenly subsampled) go to COLMAP, shrunk so that their larger side is at
     most ``max_size`` (``geometry.sfm.run_colmap`` with ``K=None``). Only the pinhole part is used
-    downstream; a large radial term is reported. Raises ReconstructionError when COLMAP cannot register at
-    least 3 frames.
+    downstream; a large radial term is reported. Features on saturated pixels (specular highlights) and
+    outside the mask are ignored.
+
+    When COLMAP registers fewer than 3 frames, K is :func:`prior_intrinsics` and the summary says so
+    (``method``, ``fallback`` True, ``warning`` with COLMAP's reason), unless ``fallback`` is False: then
+    ReconstructionError.
     """
     n = len(seq)
     step = max(1, math.ceil(n / max_frames))
@@ -70,7 +100,7 @@ def estimate_intrinsics(
         mask = cv2.resize(seq.mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
     failure = (
         f"{seq.source or seq.name}: COLMAP self-calibration registered fewer than 3 of {len(indices)} frames "
-        "(too little texture or camera motion); provide intrinsics.txt instead"
+        "(too little texture or camera motion)"
     )
     try:
         res = run_colmap(
@@ -86,11 +116,12 @@ def estimate_intrinsics(
             init_min_tri_angle=4.0,  # endoscopic motion is slow: small baselines
             seed=seed,
             camera_model=camera_model,
+            mask_saturated=True,
         )
     except SfmError as e:
-        raise ReconstructionError(failure) from e
+        return _fall_back(seq, f"{failure}: {e}", len(indices), fallback)
     if len(res.registered) < 3:
-        raise ReconstructionError(failure)
+        return _fall_back(seq, failure, len(indices), fallback)
     K = resize_intrinsics(res.K, (size[1], size[0]), (H, W))
     hfov = math.degrees(2 * math.atan(W / (2 * K[0, 0])))
     lo, hi = PLAUSIBLE_HFOV_DEG
@@ -110,13 +141,11 @@ def estimate_intrinsics(
             f"({lo:.0f}-{hi:.0f}): the estimate is probably wrong (too little camera motion?); provide "
             "intrinsics.txt"
         )
-        logger.warning(info["warning"])
     elif camera_model == "SIMPLE_RADIAL" and abs(float(res.extra_params[0])) > 0.05:
         info["warning"] = (
             f"radial distortion k1 = {float(res.extra_params[0]):.3f} is large; the network assumes undistorted "
             "frames, so undistort them first for accurate geometry"
         )
-        logger.warning(info["warning"])
     logger.info(
         "estimated K by %s: fx %.1f fy %.1f cx %.1f cy %.1f (%d frames registered)",
         info["method"],
@@ -126,4 +155,24 @@ def estimate_intrinsics(
         K[1, 2],
         info["registered"],
     )
+    return K, info
+
+
+def _fall_back(seq: Sequence, why: str, frames_used: int, fallback: bool) -> tuple[np.ndarray, dict]:
+    if not fallback:
+        raise ReconstructionError(f"{why}; provide intrinsics.txt instead")
+    K = prior_intrinsics(seq)
+    W = seq.size[1]
+    info = {
+        "method": f"the field-of-view prior ({PRIOR_HFOV_DEG:.0f} degrees across the view; COLMAP failed)",
+        "fallback": True,
+        "registered": 0,
+        "frames_used": frames_used,
+        "hfov_deg": math.degrees(2 * math.atan(W / (2 * K[0, 0]))),
+        "plausible": True,
+        "accuracy": "a prior, not a measurement: depth scale and trajectory shape are only as right as it",
+        "warning": f"{why}; intrinsics fall back to the field-of-view prior (the view's width spans "
+        f"{PRIOR_HFOV_DEG:.0f} degrees, hybrid.reconstruction.intrinsics); provide intrinsics.txt for "
+        "accurate geometry",
+    }
     return K, info

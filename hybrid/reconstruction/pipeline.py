@@ -52,6 +52,8 @@ from hybrid.reconstruction.intrinsics import estimate_intrinsics
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
 from hybrid.report import cloud_figure, colorize_depth, trajectory_figure
+from hybrid.training.adapt import ADAPT_OVERRIDES, AdaptOptions, adapt_student
+from hybrid.training.adapt import MIN_FRAMES as ADAPT_MIN_FRAMES
 from learning.inference import parse_lookup
 
 __all__ = ["REFINE_DEFAULT", "ReconstructOptions", "default_out_dir", "reconstruct"]
@@ -59,6 +61,8 @@ __all__ = ["REFINE_DEFAULT", "ReconstructOptions", "default_out_dir", "reconstru
 logger = logging.getLogger(__name__)
 
 WRITTEN_BY = "hybrid.reconstruct"
+DEFAULT_ADAPT_STEPS = 200  # --adapt without a number (chosen in README "Real endoscopy")
+ADAPT_DIR = "adapt"  # --adapt writes the adapted student here: student.pt, config.toml, log.jsonl
 DEFAULT_VIEWS = 3
 # Lookup frames by default: 1 = the previous frames, as the paper; "parallax" = chosen by sweep span.
 DEFAULT_LOOKUP = 1
@@ -100,6 +104,9 @@ class ReconstructOptions:
     overwrite: bool = False
     progress: bool = True
     default_weights: Path | None = None
+    adapt: int | None = None  # fine-tune the student on this sequence for this many steps first (--adapt)
+    adapt_teacher: Path | None = None  # the teacher for its cross-teaching (None: the run's own, if found)
+    adapt_overrides: tuple[str, ...] | None = None  # config keys for the adaptation (None: ADAPT_OVERRIDES)
 
 
 def reconstruct(opts: ReconstructOptions) -> dict:
@@ -123,6 +130,14 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         raise ReconstructionError(f"--lookup: {e}") from None
     if seq.K is None and not opts.estimate_intrinsics:
         raise ReconstructionError(_missing_intrinsics_message(seq, path))
+    if opts.adapt is not None:
+        if opts.adapt < 1:
+            raise ReconstructionError(f"--adapt takes a number of steps >= 1, got {opts.adapt}")
+        if len(seq) < ADAPT_MIN_FRAMES:
+            raise ReconstructionError(
+                f"{path}: {len(seq)} frames; --adapt needs at least {ADAPT_MIN_FRAMES} (triplets t-1, t, t+1 "
+                "to fit to); leave out --adapt"
+            )
 
     device = pick_device(opts.device)
     loaded = load_model(opts.checkpoint, device, opts.default_weights)
@@ -132,6 +147,10 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     if loaded.single_frame and int(views) != 1:
         raise ReconstructionError(
             f"{opts.checkpoint}: a single-frame teacher checkpoint runs with --views 1 only, got --views {views}"
+        )
+    if opts.adapt is not None and loaded.kind != "student":
+        raise ReconstructionError(
+            f"{opts.checkpoint}: --adapt fine-tunes a student checkpoint (student.pt); this one is a {loaded.kind}"
         )
     V = int(views) - 1  # cached lookup frames of the cost volume
     if len(seq) < V + 1:
@@ -152,18 +171,25 @@ def reconstruct(opts: ReconstructOptions) -> dict:
             K_est, est = estimate_intrinsics(seq, tmp / "_intrinsics")
             shutil.rmtree(tmp / "_intrinsics", ignore_errors=True)
             intrinsics = {"source": "ESTIMATED by " + est["method"], **est}
+            by = (
+                "the field-of-view prior (COLMAP self-calibration failed)"
+                if est.get("fallback")
+                else f"COLMAP self-calibration ({est['registered']} of {est['frames_used']} frames registered)"
+            )
             warnings.append(
-                f"intrinsics were estimated by COLMAP self-calibration ({est['registered']} of "
-                f"{est['frames_used']} frames registered): fx {K_est[0, 0]:.1f}, fy {K_est[1, 1]:.1f}, "
+                f"intrinsics were estimated by {by}: fx {K_est[0, 0]:.1f}, fy {K_est[1, 1]:.1f}, "
                 f"cx {K_est[0, 2]:.1f}, cy {K_est[1, 2]:.1f} px, a horizontal field of view of "
                 f"{est['hfov_deg']:.0f} degrees. How sure: {est['accuracy']}"
                 + (f". {est['warning']}" if "warning" in est else "")
             )
-            logger.warning(warnings[-1])
+
             seq = replace(seq, K=K_est)
         plan = plan_frames(seq, width, height)
+        adaptation = None
+        if opts.adapt is not None:
+            loaded, adaptation = _adapt(loaded, seq, opts, tmp, out, device)
         info = _run_and_write(
-            seq, plan, loaded, V, lookup, opts, tmp, device, warnings, intrinsics, path, wall0
+            seq, plan, loaded, V, lookup, opts, tmp, device, warnings, intrinsics, path, wall0, adaptation
         )
         finish_output(tmp, out, WRITTEN_BY)
     except BaseException:
@@ -172,6 +198,33 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     logger.info("wrote %s", out)
     info["out"] = str(out)
     return info
+
+
+def _adapt(
+    loaded: LoadedModel, seq: Sequence, opts: ReconstructOptions, tmp: Path, out: Path, device: torch.device
+) -> tuple[LoadedModel, dict]:
+    """The student fine-tuned on ``seq`` (``hybrid.training.adapt``), its weights in ``tmp/adapt/``; the
+    model's record names where they will lie once the output is in place (``out/adapt/student.pt``), which is
+    what ``hybrid.evaluate`` reloads."""
+    logger.info("adapting the student to %s for %d steps (--adapt)", seq.source or seq.name, opts.adapt)
+    result = adapt_student(
+        loaded.model,
+        loaded.cfg,
+        seq,
+        tmp / ADAPT_DIR,
+        AdaptOptions(
+            steps=int(opts.adapt),
+            teacher=opts.adapt_teacher,
+            overrides=ADAPT_OVERRIDES if opts.adapt_overrides is None else tuple(opts.adapt_overrides),
+        ),
+        device,
+        checkpoint=loaded.checkpoint,
+        progress=opts.progress,
+    )
+    summary = {**result.summary, "checkpoint": f"{ADAPT_DIR}/student.pt", "from": str(loaded.checkpoint)}
+    final = (Path(out) / ADAPT_DIR / "student.pt").absolute()
+    adapted = replace(loaded, model=result.model, source="adapted", checkpoint=final)
+    return adapted, summary
 
 
 def _lookup_summary(inference) -> dict:
@@ -200,6 +253,7 @@ def _run_and_write(
     intrinsics: dict,
     path: Path,
     wall0: float,
+    adaptation: dict | None = None,
 ) -> dict:
     """Inference, refinement, cloud, COLMAP model, pictures, reconstruction.json and report, all into ``tmp``."""
     n = len(seq)
@@ -312,6 +366,7 @@ def _run_and_write(
         "intrinsics": intrinsics,
         "units": "model (self-supervised: unknown scale, nominally mm)",
         "model": loaded.record(),
+        "adaptation": adaptation,
         "device": str(device),
         "fps": {
             "total": n / wall,

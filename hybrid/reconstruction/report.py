@@ -26,6 +26,8 @@ OUTPUT_FILES = (
     ("cloud.ply", "fused point cloud (binary PLY)"),
     ("sparse/", "COLMAP model: cameras, images and points3D .bin"),
     ("reconstruction.json", "settings, timings, warnings, the model used"),
+    ("adapt/student.pt", "the student adapted to this sequence (--adapt): pass it to --checkpoint"),
+    ("adapt/log.jsonl", "the adaptation's losses, step by step"),
     ("metrics.json", "the evaluation's metrics (hybrid.evaluate)"),
     ("colmap/", "COLMAP's own reconstruction (hybrid.evaluate --colmap)"),
     ("preview.png", "frames and depth"),
@@ -70,6 +72,21 @@ def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
         ["part", "seconds (all frames)"],
         [(k, float(v)) for k, v in timings.items()] + ([("total (wall clock)", float(wall))] if wall else []),
     )
+    a = info.get("adaptation")
+    if a:
+        rep.heading("Adaptation", 2)
+        rows = [
+            ("steps x batch", f"{a['steps']} x {a['batch_size']} ({a['triplets']} triplets, lr {a['lr']:g})"),
+            ("from", a.get("from")),
+            ("seconds", f"{a['seconds']:.0f}"),
+            (
+                "photometric error before -> after",
+                f"{a['photometric_before']:.4f} -> {a['photometric_after']:.4f} "
+                f"({100 * a['photometric_change']:+.1f}%)",
+            ),
+            ("cross-teaching weight", a["cross_teaching"]),
+        ] + [("note", n) for n in a.get("notes", [])]
+        rep.table(["adaptation (self-supervised, no ground truth)", "value"], rows)
     rep.heading("Files", 2)
     rep.links([(name, what) for name, what in OUTPUT_FILES if (recon_dir / name).exists()])
     if (recon_dir / "preview.png").is_file():

@@ -77,12 +77,23 @@ class Loop:
     """Steps over a dataset for a number of steps with checkpoints, logs, resume and NaN checks."""
 
     def __init__(
-        self, run_dir: Path, cfg: TrainConfig, d: Dist, device: torch.device, dataset: TripletDataset
+        self,
+        run_dir: Path,
+        cfg: TrainConfig,
+        d: Dist,
+        device: torch.device,
+        dataset: TripletDataset,
+        tensorboard: bool = True,
+        save_state: bool = True,
+        progress: bool = True,
     ):
+        """``save_state`` False: checkpoints hold the weights only (no ``name_state.pt``; nothing to resume,
+        as for a per-video adaptation); ``progress`` False: no progress bar."""
         self.run_dir, self.cfg, self.d, self.device, self.dataset = run_dir, cfg, d, device, dataset
         self.ckpt_dir = run_dir / "checkpoints"
+        self.save_state, self.progress = save_state, progress
         self.tb = None
-        if d.main:
+        if d.main and tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
@@ -180,6 +191,8 @@ class Loop:
             if cfg.keep_last > 0:
                 save_checkpoint(self.ckpt_dir / f"{name}-step{step:07d}.pt", weights)
             prune_checkpoints(self.ckpt_dir, name, cfg.keep_last)
+            if not self.save_state:
+                return
             state = {
                 **weights,
                 "optimizer": optim.state_dict(),
@@ -195,7 +208,7 @@ class Loop:
             total=total_steps,
             initial=start,
             desc=label,
-            disable=not self.d.main,
+            disable=not (self.d.main and self.progress),
             dynamic_ncols=True,
             file=sys.stderr,
             mininterval=1.0,

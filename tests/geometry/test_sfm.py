@@ -6,7 +6,7 @@ import pytest
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from geometry.sfm import SfmError, read_colmap_model, run_colmap, write_colmap_model
+from geometry.sfm import SfmError, read_colmap_model, run_colmap, saturation_mask, write_colmap_model
 from geometry.synthetic import render_sequence
 from geometry.trajectory import absolute_trajectory_error, path_length
 
@@ -125,6 +125,37 @@ def test_featureless_images_raise_sfm_error_with_a_reason(tmp_path):
     K = np.array([[80.0, 0, 39.5], [0, 80.0, 31.5], [0, 0, 1]])
     with pytest.raises(SfmError, match="features per image"):
         run_colmap(images, K, tmp_path)
+
+
+def test_saturation_mask_covers_highlights_and_their_halo():
+    im = np.full((20, 30, 3), 100, np.uint8)
+    im[8:11, 10:13] = 250  # a highlight
+    im[2, 25] = (255, 255, 120)  # bright but not white: not a highlight
+    keep = saturation_mask(im, grow=2)
+    assert not keep[8:11, 8:15].any() and not keep[6:13, 10:13].any()  # the highlight, grown by 2 px
+    assert keep[2, 25] and keep[6, 8] and keep.sum() > 20 * 30 - 7 * 7  # a disc, not a box
+
+
+def test_no_features_on_highlights_or_outside_the_view(strong_surface_sequence, tmp_path):
+    images = strong_surface_sequence.images[:4].copy()
+    images[:, 100:140, 140:180] = 255  # a highlight in every frame
+    view = np.ones(images.shape[1:3], bool)
+    view[:, :40] = False
+    try:
+        run_colmap(list(images), strong_surface_sequence.K, tmp_path, mask=view, mask_saturated=True)
+    except SfmError:
+        pass  # only the features matter here
+    db = pycolmap.Database.open(str(tmp_path / "database.db"))
+    try:
+        keypoints = [db.read_keypoints(image.image_id) for image in db.read_all_images()]
+    finally:
+        db.close()
+    xy = np.concatenate(keypoints)[:, :2] - 0.5  # COLMAP: pixel centres at +0.5
+    assert len(xy) > 200
+    inside_highlight = (xy[:, 0] > 138) & (xy[:, 0] < 182) & (xy[:, 1] > 98) & (xy[:, 1] < 142)
+    assert not inside_highlight.any() and (xy[:, 0] >= 39).all()
+    with pytest.raises(ValueError, match="as arrays"):
+        run_colmap(tmp_path, strong_surface_sequence.K, tmp_path / "w", mask_saturated=True)
 
 
 def test_bad_inputs_are_reported(tmp_path):

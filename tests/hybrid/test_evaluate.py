@@ -3,6 +3,7 @@ a perfect (oracle) reconstruction scores perfectly, the V sweep re-runs the same
 SfM ground truth are compared, and bad input fails with exit status 2."""
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -294,6 +295,90 @@ def test_sinus_sequence_end_to_end_with_sfm_ground_truth(tmp_path, capsys, sinus
     assert code == (0 if m["colmap"]["ok"] else 2)
     if m["colmap"]["ok"]:
         assert "COLMAP vs ground truth" in printed and "network (refined) vs COLMAP" in printed
+
+    # The same figures computed here from the raw files, sharing no code with hybrid.evaluate.
+    hand = _sinus_scores_by_hand(sinus_dir, out, 12)
+    assert m["sfm_depth"]["abs_rel"]["mean"] == pytest.approx(hand["abs_rel"], abs=1e-6)
+    assert m["sfm_depth_constant"]["abs_rel"]["mean"] == pytest.approx(hand["constant"], abs=1e-6)
+    assert m["sfm_depth"]["n_frames"] == hand["n_frames"]
+    assert m["pose"]["refined"]["ate_full"]["rmse"] == pytest.approx(hand["ate_rmse"], rel=1e-6)  # poses.txt
+    assert "constant depth, same points" in printed
+
+
+def _sinus_scores_by_hand(root: Path, rec: Path, n: int) -> dict:
+    """Sparse Abs Rel (bilinear depth at each SfM point seen in a frame, per-frame median scaling), the same
+    for constant depth, and the ATE RMSE of the camera centres after a Umeyama Sim(3), from the raw files."""
+    ids = [int(v) for v in (root / "visible_view_indexes").read_text().split()][:n]
+    fx, fy, cx, cy = (float(v) for v in (root / "camera_intrinsics_per_view").read_text().split()[:4])
+    text = (root / "motion.yaml").read_text()
+    nums = [float(v) for v in re.findall(r"[xyzw]:\s*(-?[\d.eE+-]+)", text)]
+    pose = np.array(nums).reshape(-1, 7)[:n]  # position x y z, orientation x y z w
+    lines = (root / "structure.ply").read_text().splitlines()
+    count = int(next(ln for ln in lines if ln.startswith("element vertex")).split()[-1])
+    start = lines.index("end_header") + 1
+    points = np.array([[float(v) for v in ln.split()[:3]] for ln in lines[start : start + count]])
+    seen: dict[int, list[int]] = {i: [] for i in range(n)}
+    p = -1
+    for v in (int(x) for x in (root / "view_indexes_per_point").read_text().split()):
+        if v < 0:
+            p += 1
+        elif v in ids:
+            seen[ids.index(v)].append(p)
+
+    def rot(q):  # x, y, z, w -> R
+        x, y, z, w = q / np.linalg.norm(q)
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+
+    abs_rel, constant = [], []
+    for i in range(n):
+        depth = np.load(rec / "depth" / f"{i:06d}.npy").astype(np.float64)
+        cam = (points[seen[i]] - pose[i, :3]) @ rot(pose[i, 3:])  # R^T (X - c), row-wise
+        z = cam[:, 2]
+        u, v = fx * cam[:, 0] / z + cx, fy * cam[:, 1] / z + cy
+        preds, gts = [], []
+        for uu, vv, zz in zip(u, v, z):
+            x0, y0 = int(np.floor(uu)), int(np.floor(vv))
+            if zz <= 0 or x0 < 0 or y0 < 0 or x0 + 1 >= depth.shape[1] or y0 + 1 >= depth.shape[0]:
+                continue
+            quad = depth[y0 : y0 + 2, x0 : x0 + 2]
+            ax, ay = uu - x0, vv - y0
+            weights = np.array([[(1 - ax) * (1 - ay), ax * (1 - ay)], [(1 - ax) * ay, ax * ay]])
+            if (quad[weights > 0] <= 0).any():
+                continue  # touches a pixel without prediction
+            preds.append(float((quad * weights).sum()))
+            gts.append(zz)
+        if len(gts) < 5:
+            continue
+        preds, gts = np.array(preds), np.array(gts)
+        preds *= np.median(gts) / np.median(preds)
+        abs_rel.append(np.mean(np.abs(gts - preds) / gts))
+        constant.append(np.mean(np.abs(gts - np.median(gts)) / gts))
+    # ATE: Umeyama Sim(3) of the network's camera centres onto the SfM ones
+    rows = [
+        ln for ln in (rec / "poses.txt").read_text().splitlines() if ln.strip() and not ln.startswith("#")
+    ]
+    est = np.array([[float(v) for v in ln.split()[1:4]] for ln in rows])
+    ref = pose[:, :3]
+    me, mr = est.mean(0), ref.mean(0)
+    E, R_ = est - me, ref - mr
+    U, S, Vt = np.linalg.svd(R_.T @ E / n)
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    Rm = U @ D @ Vt
+    scale = np.trace(np.diag(S) @ D) / (E**2).sum(1).mean()
+    aligned = scale * E @ Rm.T + mr
+    ate = float(np.sqrt(((aligned - ref) ** 2).sum(1).mean()))
+    return {
+        "abs_rel": float(np.mean(abs_rel)),
+        "constant": float(np.mean(constant)),
+        "n_frames": len(abs_rel),
+        "ate_rmse": ate,
+    }
 
 
 def test_bad_input_exits_2_with_one_message(evaluated, tmp_path, capsys):

@@ -356,6 +356,42 @@ def test_estimate_intrinsics_by_colmap_self_calibration(tmp_path):
     assert "estimated by COLMAP self-calibration" in (out / "report.html").read_text()
 
 
+def test_prior_intrinsics_span_the_view():
+    from hybrid.reconstruction.intrinsics import PRIOR_HFOV_DEG, prior_intrinsics
+
+    mask = np.zeros((90, 160), bool)
+    mask[5:85, 40:120] = True  # an 80-pixel view at x 40..119
+    K = prior_intrinsics(Sequence(images=np.zeros((2, 90, 160, 3), np.uint8), K=None, mask=mask))
+    f = 40 / np.tan(np.radians(PRIOR_HFOV_DEG / 2))
+    np.testing.assert_allclose(K, [[f, 0, 79.5], [0, f, 44.5], [0, 0, 1]])
+
+
+def test_estimate_intrinsics_falls_back_to_the_prior_with_one_warning(tmp_path, capfd):
+    """Frames COLMAP cannot use: the prior, said once; none of COLMAP's own lines reach the terminal."""
+    yy, xx = np.mgrid[:96, :128]
+    frames = np.stack([np.dstack([130 + 0 * xx + i, 60 + xx // 8, 50 + yy // 8]) for i in range(6)])
+    frames = frames.astype(np.uint8)
+    frames[:, (xx - 64) ** 2 + (yy - 48) ** 2 > 44**2] = 0  # a round view, found from the frames
+    bare = tmp_path / "flat"
+    (bare / "images").mkdir(parents=True)
+    for i, im in enumerate(frames):
+        cv2.imwrite(str(bare / "images" / f"{i:06d}.png"), im[:, :, ::-1])
+    ckpt = _save_student(tmp_path / "s.pt", make_config("smoke"))
+    out = tmp_path / "out"
+    code = rc.main(
+        [str(bare), "--checkpoint", str(ckpt), "--estimate-intrinsics", "--out", str(out), "--quiet"]
+    )
+    err = capfd.readouterr().err
+    assert code == 0
+    info = json.loads((out / INFO_NAME).read_text())["intrinsics"]
+    assert info["fallback"] and info["registered"] == 0 and "prior" in info["method"]
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert sum("field-of-view prior" in ln for ln in lines) == 1 and "features per image" in err
+    assert not any(ln[:1] in "IWEF" and ln[1:9].isdigit() for ln in lines), err  # glog's "W20261215 ..."
+    K = np.array(json.loads((out / INFO_NAME).read_text())["K_full"])
+    np.testing.assert_allclose(K[0, 0], 44.5 / np.tan(np.radians(40)), rtol=0.05)
+
+
 def test_an_unknown_lookup_is_a_usage_error(data, tmp_path, capsys):
     _, seq_dir, ckpt = data
     with pytest.raises(SystemExit) as e:

@@ -69,3 +69,20 @@ def test_check_batch_names_what_breaks_the_contract(sequences):
     for broken, message in cases:
         with pytest.raises(ValueError, match=message):
             check_batch(broken)
+
+
+def test_a_round_view_is_cropped_for_training_as_for_inference():
+    """A wide frame with a round field of view: training samples see the pixels, K and mask inference sees."""
+    import numpy as np
+
+    from hybrid.reconstruction.frames import plan_frames
+
+    r = render_sequence("surface", frames=5, size=(160, 96), seed=1, fov_mask=True)
+    seq = Sequence(images=r.images, K=r.K, mask=r.mask, name="round")
+    plan = plan_frames(seq, 64, 64)
+    assert plan.crop[2] < 160  # the black sides are cut
+    sample = TripletDataset([seq], 64, 64, num_keypoints=0, color_aug=False)[0]
+    np.testing.assert_allclose(sample["K"].numpy(), plan.K_net, rtol=1e-6)
+    np.testing.assert_array_equal(sample["mask"][0].numpy() > 0.5, plan.net_sequence.mask)
+    expected = torch.from_numpy(plan.network_image(1)).permute(2, 0, 1).float() / 255
+    assert torch.allclose(sample["images"][0], expected)

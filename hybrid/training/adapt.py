@@ -1,0 +1,256 @@
+"""Per-video adaptation: the student fine-tuned, self-supervised, on the one sequence it will reconstruct.
+
+The paper's losses (and the run's own additions, as its config has them) on the sequence's own frame triplets,
+at the checkpoint's resolution, with the field-of-view crop and mask as at inference; no ground truth is read.
+Cross-teaching needs the run's teacher: it is found beside the checkpoint (``teacher.pt``, or the run's
+``teacher_path.txt``) or given; without one that term is off and the summary says so. What it writes, into
+``out_dir``: ``student.pt`` (the adapted weights with their config, what ``--checkpoint`` takes),
+``log.jsonl`` and ``config.toml``; no optimiser state.
+
+How well it did is told without ground truth too: the dense photometric error (SSIM + L1, Monodepth2's
+per-pixel minimum over t-1 and t+1, inside the field of view) of the model's own depth and poses on every
+triplet, before and after.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geometry.files import write_text_atomic
+from geometry.warp import warp_image
+from hybrid.config import TrainConfig, apply_overrides, to_toml
+from hybrid.data.samples import TripletDataset
+from hybrid.data.sequence import Sequence
+from hybrid.errors import TrainingError
+from hybrid.models import load_teacher, loss_weights
+from hybrid.training.loop import Dist, Loop, total_steps
+from hybrid.training.stages import StudentStep
+from learning.losses import min_reprojection_loss
+from learning.model import MultiFrameDepthModel
+
+__all__ = [
+    "AdaptOptions",
+    "AdaptResult",
+    "adapt_student",
+    "find_teacher",
+    "photometric_error",
+    "probe_dataset",
+    "MIN_FRAMES",
+]
+
+logger = logging.getLogger(__name__)
+
+ADAPT_OVERRIDES = ("loss.pose_prior=0", "loss.pose_prior_in_photometric=false")
+MIN_FRAMES = 5  # fewer frames give too few triplets to fit a network to without overfitting them at once
+TEACHER_FILE = "teacher_path.txt"  # hybrid.training.run writes it for a student-only run
+
+
+@dataclass
+class AdaptOptions:
+    """steps: optimiser steps (each a batch of the sequence's triplets); lr: None = half the run's own;
+    batch_size: None = the run's own; teacher: a teacher checkpoint for cross-teaching (None: the run's,
+    found beside the checkpoint); seed: the sample order and augmentations."""
+
+    steps: int = 200
+    lr: float | None = None
+    batch_size: int | None = None
+    teacher: Path | None = None
+    seed: int = 0
+    # ``section.key=value`` on top of the run's config for the adaptation; by default the paper's loss set: the
+    # classical two-view pose prior is off, since on a slow real camera it pulled depth and poses astray
+    # (README, "Real endoscopy").
+    overrides: tuple[str, ...] = ADAPT_OVERRIDES
+
+
+@dataclass
+class AdaptResult:
+    model: MultiFrameDepthModel
+    checkpoint: Path
+    summary: dict
+
+
+def find_teacher(checkpoint: Path) -> Path | None:
+    """The teacher of the run a student checkpoint comes from: ``teacher.pt`` beside it, or the run's
+    recorded ``--teacher`` (``RUN/teacher_path.txt``); None when there is neither."""
+    checkpoint = Path(checkpoint)
+    beside = checkpoint.with_name("teacher.pt")
+    if beside.is_file():
+        return beside
+    recorded = checkpoint.parent.parent / TEACHER_FILE
+    if recorded.is_file():
+        path = Path(recorded.read_text().strip())
+        if path.is_file():
+            return path
+    return None
+
+
+def probe_dataset(seq: Sequence, cfg: TrainConfig) -> TripletDataset:
+    """Every triplet of ``seq`` at step 1, t-1 as the lookup, no augmentation: what :func:`photometric_error`
+    scores."""
+    return TripletDataset(
+        [seq],
+        cfg.data.width,
+        cfg.data.height,
+        num_lookup=1,
+        static_prob=0.0,
+        zero_cv_prob=0.0,
+        color_aug=False,
+        num_keypoints=0,
+        frame_step_max=1,
+    )
+
+
+@torch.no_grad()
+def photometric_error(model: MultiFrameDepthModel, dataset: TripletDataset, device: torch.device) -> float:
+    """Mean per-pixel photometric error (SSIM + L1, minimum over t-1 and t+1, inside the field of view) of the
+    model's own depth (t-1 in the cost volume) and PoseNet poses over every triplet of ``dataset`` (built
+    without augmentation)."""
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    try:
+        for start in range(0, len(dataset), 8):
+            samples = [dataset[i] for i in range(start, min(len(dataset), start + 8))]
+            batch = {k: v.to(device) for k, v in torch.utils.data.default_collate(samples).items()}
+            images = batch["images"]
+            poses = model.predict_poses(images, batch["offsets"])
+            sources, src_from_tgt, src_valid, zero_cv = model.cost_volume_inputs(batch, images, poses)
+            depth = model(images[:, 0], sources, src_from_tgt, batch["K"], src_valid, zero_cv)["depth"]
+            loss_poses = model.loss_source_poses(batch, poses)
+            warped, valid = [], []
+            for j, f in enumerate(batch["loss_sources"][0].tolist()):
+                w, v = warp_image(images[:, f], depth, loss_poses[:, j], batch["K"])
+                warped.append(w)
+                valid.append(v)
+            err = min_reprojection_loss(
+                images[:, 0], torch.stack(warped, 1), torch.stack(valid, 1), batch["mask"]
+            )
+            total += float(err) * len(samples)
+            count += len(samples)
+    finally:
+        model.train(was_training)
+    return total / max(count, 1)
+
+
+def adapt_student(
+    model: MultiFrameDepthModel,
+    cfg: TrainConfig,
+    seq: Sequence,
+    out_dir: Path,
+    opts: AdaptOptions,
+    device: torch.device,
+    checkpoint: Path | None = None,
+    progress: bool = True,
+) -> AdaptResult:
+    """Fine-tune a copy of ``model`` (trained with ``cfg``) on ``seq`` (K known) for ``opts.steps`` steps.
+
+    ``checkpoint``: where the weights came from, to find the run's teacher when ``opts.teacher`` is None.
+    Raises TrainingError for a step count below 1 or a sequence shorter than ``MIN_FRAMES``.
+    """
+    if opts.steps < 1:
+        raise TrainingError(f"--adapt takes a number of steps >= 1, got {opts.steps}")
+    if len(seq) < MIN_FRAMES:
+        raise TrainingError(
+            f"{seq.source or seq.name}: {len(seq)} frames; adaptation needs at least {MIN_FRAMES} "
+            "(triplets t-1, t, t+1 to fit to)"
+        )
+    t0 = time.perf_counter()
+    cfg = apply_overrides(copy.deepcopy(cfg), list(opts.overrides))
+    cfg.seed = opts.seed
+    cfg.optim.lr = opts.lr if opts.lr is not None else cfg.optim.lr / 2
+    cfg.optim.batch_size = opts.batch_size or cfg.optim.batch_size
+    cfg.optim.epochs, cfg.optim.max_steps = opts.steps, opts.steps  # total_steps takes the smaller
+    cfg.optim.lr_step_epochs = 10**9  # one constant rate: a few hundred steps need no schedule
+    cfg.optim.freeze_pose_range_step = 0
+    cfg.keep_last = 0
+    cfg.checkpoint_every = opts.steps
+    cfg.log_every = max(1, min(cfg.log_every, opts.steps // 10 or 1))
+
+    notes: list[str] = []
+    teacher = None
+    if cfg.loss.cross_teaching > 0:
+        path = opts.teacher or (find_teacher(checkpoint) if checkpoint is not None else None)
+        if path is None:
+            notes.append(
+                "no teacher found beside the checkpoint (teacher.pt or the run's teacher_path.txt): "
+                "cross-teaching is off for the adaptation"
+            )
+            logger.warning(notes[-1])
+            cfg.loss.cross_teaching = 0.0
+        else:
+            teacher = load_teacher(Path(path), cfg, device)
+            notes.append(f"cross-teaching from the teacher {path}")
+
+    adapted = copy.deepcopy(model).to(device)
+    adapted.train()
+    dataset = TripletDataset(
+        [seq],
+        cfg.data.width,
+        cfg.data.height,
+        num_lookup=cfg.data.num_lookup,
+        static_prob=cfg.data.static_prob,
+        zero_cv_prob=cfg.data.zero_cv_prob,
+        color_aug=cfg.data.color_aug,
+        num_keypoints=cfg.model.num_keypoints if cfg.model.patch != "pixel" else 0,
+        seed=cfg.seed,
+        frame_step_max=cfg.data.frame_step_max,
+        pose_prior=cfg.loss.pose_prior > 0,
+    )
+    probe = probe_dataset(seq, cfg)
+    before = photometric_error(adapted, probe, device)
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out_dir / "config.toml", to_toml(cfg))
+    loop = Loop(out_dir, cfg, Dist(), device, dataset, tensorboard=False, save_state=False, progress=progress)
+    loop.ckpt_dir = out_dir
+    step_module = StudentStep(adapted, teacher, loss_weights(cfg))
+    spe = loop.steps_per_epoch(cfg.optim.batch_size)
+    steps = total_steps(cfg.optim.epochs, cfg.optim.max_steps, spe)
+
+    def payload() -> dict:
+        r = adapted.depth_net.cost_volume.depth_range
+        return {"model": adapted.state_dict(), "depth_range": [float(r.d_min), float(r.d_max)]}
+
+    loop.run(
+        "student",
+        step_module,
+        [p for p in adapted.parameters() if p.requires_grad],
+        steps,
+        cfg.optim.batch_size,
+        cfg.optim.lr,
+        payload,
+        None,
+        stage="adapt",
+    )
+    after = photometric_error(adapted, probe, device)
+    adapted.eval()
+    summary = {
+        "steps": steps,
+        "batch_size": cfg.optim.batch_size,
+        "lr": cfg.optim.lr,
+        "triplets": len(dataset),
+        "resolution": [cfg.data.width, cfg.data.height],
+        "photometric_before": before,
+        "photometric_after": after,
+        "photometric_change": (after - before) / before if before > 0 else float("nan"),
+        "seconds": time.perf_counter() - t0,
+        "cross_teaching": cfg.loss.cross_teaching,
+        "notes": notes,
+        "checkpoint": str(out_dir / "student.pt"),
+    }
+    logger.info(
+        "adapted in %.0f s: photometric error %.4f -> %.4f (%+.1f%%)",
+        summary["seconds"],
+        before,
+        after,
+        100 * summary["photometric_change"] if np.isfinite(summary["photometric_change"]) else float("nan"),
+    )
+    return AdaptResult(adapted, out_dir / "student.pt", summary)
