@@ -22,7 +22,7 @@ from hybrid.reconstruction.pipeline import (
     ReconstructOptions,
     reconstruct,
 )
-from hybrid.training.adapt import ADAPT_OVERRIDES
+from hybrid.training.adapt import ADAPT_OVERRIDES, ANCHORS
 from learning.inference import LOOKUP_BUFFER, MIN_SWEEP_PX
 
 EXAMPLES = """examples:
@@ -120,6 +120,13 @@ def build_parser() -> argparse.ArgumentParser:
         "checkpoint; without one that term is off)",
     )
     p.add_argument(
+        "--adapt-anchor",
+        choices=ANCHORS,
+        default="teacher",
+        help="whom the adaptation's cross-teaching pulls toward: the run's teacher (the paper; default) or "
+        "self, the student as it was before adapting (no teacher checkpoint needed)",
+    )
+    p.add_argument(
         "--adapt-set",
         dest="adapt_overrides",
         action="append",
@@ -153,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         adapt=args.adapt,
         adapt_teacher=args.adapt_teacher,
         adapt_overrides=args.adapt_overrides,
+        adapt_anchor=args.adapt_anchor,
         device=args.device,
         overwrite=args.overwrite,
         progress=not args.quiet,

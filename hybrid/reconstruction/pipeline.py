@@ -107,6 +107,9 @@ class ReconstructOptions:
     adapt: int | None = None  # fine-tune the student on this sequence for this many steps first (--adapt)
     adapt_teacher: Path | None = None  # the teacher for its cross-teaching (None: the run's own, if found)
     adapt_overrides: tuple[str, ...] | None = None  # config keys for the adaptation (None: ADAPT_OVERRIDES)
+    adapt_anchor: str = (
+        "teacher"  # cross-teaching toward the run's teacher, or "self" (the unadapted student)
+    )
 
 
 def reconstruct(opts: ReconstructOptions) -> dict:
@@ -215,6 +218,7 @@ def _adapt(
         AdaptOptions(
             steps=int(opts.adapt),
             teacher=opts.adapt_teacher,
+            anchor=opts.adapt_anchor,
             overrides=ADAPT_OVERRIDES if opts.adapt_overrides is None else tuple(opts.adapt_overrides),
         ),
         device,

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from geometry.files import write_text_atomic
 from geometry.warp import warp_image
@@ -36,6 +37,8 @@ from learning.losses import min_reprojection_loss
 from learning.model import MultiFrameDepthModel
 
 __all__ = [
+    "ANCHORS",
+    "FrozenAnchor",
     "AdaptOptions",
     "AdaptResult",
     "adapt_student",
@@ -67,6 +70,33 @@ class AdaptOptions:
     # classical two-view pose prior is off, since on a slow real camera it pulled depth and poses astray
     # (README, "Real endoscopy").
     overrides: tuple[str, ...] = ADAPT_OVERRIDES
+    # Whom cross-teaching pulls toward: "teacher" (the paper: the run's single-frame teacher) or "self" (the
+    # student as it was before adapting, single-frame, frozen: an anchor against drift, as in test-time
+    # adaptation; it needs no teacher checkpoint).
+    anchor: str = "teacher"
+
+
+ANCHORS = ("teacher", "self")
+
+
+class FrozenAnchor(nn.Module):
+    """A frozen copy of a student as a single-frame depth predictor (the teacher interface cross-teaching
+    uses): ``predict_depth(image B,3,H,W) -> B,1,H,W``, with the sequence's network-size ``K`` 3x3."""
+
+    def __init__(self, model: MultiFrameDepthModel, K: np.ndarray):
+        super().__init__()
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.register_buffer("K", torch.as_tensor(np.asarray(K), dtype=torch.float32)[None])
+
+    def train(self, mode: bool = True) -> FrozenAnchor:
+        return super().train(False)  # always in eval mode
+
+    @torch.no_grad()
+    def predict_depth(self, image: torch.Tensor) -> torch.Tensor:
+        K = self.K.to(image.device).expand(image.shape[0], 3, 3)
+        return self.model(image, None, None, K)["depth"]
 
 
 @dataclass
@@ -173,9 +203,15 @@ def adapt_student(
     cfg.checkpoint_every = opts.steps
     cfg.log_every = max(1, min(cfg.log_every, opts.steps // 10 or 1))
 
+    if opts.anchor not in ANCHORS:
+        raise TrainingError(
+            f"the adaptation's anchor must be one of {', '.join(ANCHORS)}, got {opts.anchor!r}"
+        )
     notes: list[str] = []
     teacher = None
-    if cfg.loss.cross_teaching > 0:
+    if cfg.loss.cross_teaching > 0 and opts.anchor == "self":
+        pass  # built below, once the sequence's network-size K is known
+    elif cfg.loss.cross_teaching > 0:
         path = opts.teacher or (find_teacher(checkpoint) if checkpoint is not None else None)
         if path is None:
             notes.append(
@@ -203,6 +239,9 @@ def adapt_student(
         frame_step_max=cfg.data.frame_step_max,
         pose_prior=cfg.loss.pose_prior > 0,
     )
+    if cfg.loss.cross_teaching > 0 and opts.anchor == "self":
+        teacher = FrozenAnchor(model, dataset.sequences[0].K).to(device)
+        notes.append("cross-teaching toward the student as it was before adapting (anchor: self)")
     probe = probe_dataset(seq, cfg)
     before = photometric_error(adapted, probe, device)
 
@@ -243,6 +282,7 @@ def adapt_student(
         "photometric_change": (after - before) / before if before > 0 else float("nan"),
         "seconds": time.perf_counter() - t0,
         "cross_teaching": cfg.loss.cross_teaching,
+        "anchor": opts.anchor if cfg.loss.cross_teaching > 0 else None,
         "notes": notes,
         "checkpoint": str(out_dir / "student.pt"),
     }

@@ -147,3 +147,29 @@ def test_reconstruct_adapt_bad_input_is_one_message_and_nothing_written(world, t
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert code == 2 and len(err) == 1 and phrase in err[0], err
     assert not out.exists() and not any(p.name.startswith(".rec") for p in tmp_path.iterdir())
+
+
+def test_self_anchor_needs_no_teacher_and_is_the_unadapted_student(world, tmp_path):
+    from hybrid.training.adapt import FrozenAnchor
+
+    _, seq_dir, student = world
+    lone = tmp_path / "lone.pt"
+    lone.write_bytes(student.read_bytes())
+    loaded = load_model(lone)
+    seq = read_sequence(seq_dir)
+    probe = probe_dataset(seq, loaded.cfg)
+    sample = probe[0]
+    anchor = FrozenAnchor(loaded.model, sample["K"].numpy())
+    image = sample["images"][None, 0]
+    with torch.no_grad():
+        want = loaded.model(image, None, None, sample["K"][None])["depth"]
+    assert torch.equal(anchor.predict_depth(image), want)
+    anchor.train()
+    assert not anchor.training and not any(p.requires_grad for p in anchor.parameters())
+
+    opts = AdaptOptions(steps=2, anchor="self")
+    res = adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "a", opts, "cpu", lone)
+    assert res.summary["cross_teaching"] > 0 and res.summary["anchor"] == "self"
+    assert "anchor: self" in res.summary["notes"][0]
+    with pytest.raises(Exception, match="anchor must be one of"):
+        adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "b", AdaptOptions(steps=1, anchor="x"), "cpu")
