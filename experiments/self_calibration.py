@@ -36,7 +36,7 @@ def calibrate(seq: Sequence, model: str) -> dict:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="selfcal-") as tmp:
         try:
-            K, info = estimate_intrinsics(replace(seq, K=None), tmp, camera_model=model)
+            K, info = estimate_intrinsics(replace(seq, K=None), tmp, camera_model=model, fallback=False)
         except ReconstructionError as e:
             return {"ok": False, "error": str(e), "seconds": time.perf_counter() - t0}
     return {

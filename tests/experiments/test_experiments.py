@@ -20,6 +20,7 @@ from experiments import (
     probe_cost_volume,
     probe_student,
     readme_figure,
+    real_adaptation,
     self_calibration,
     two_view_pose,
 )
@@ -284,3 +285,18 @@ def test_direct_alignment_recovers_a_perturbed_pose_on_rendered_frames():
         return (T[0, :3, 3] - true[0, :3, 3]).norm() + (T[0, :3, :3] - true[0, :3, :3]).norm() * 10
 
     assert error(refined) < 0.5 * error(off)
+
+
+def test_real_adaptation(checkpoints, tmp_path, sinus_dir):
+    student, teacher = checkpoints
+    out = tmp_path / "r.json"
+    args = [str(student), "--teacher", str(teacher), "--sequence", str(sinus_dir), "--frames", "6"]
+    args += ["--steps", "1", "--variants", "self_anchor", "--no-colmap", "--out", str(out), "--threads", "1"]
+    report = real_adaptation.main(args)
+    rows = report["rows"]
+    assert set(rows) == {"teacher", "student", "self_anchor"} and _written(out)["rows"].keys() == rows.keys()
+    for r in rows.values():
+        assert (
+            0 < r["abs_rel"]["mean"] < 1 and 0 < r["constant_abs_rel"]["mean"] < 1 and r["ate_over_path"] >= 0
+        )
+    assert rows["self_anchor"]["anchor"] == "self" and rows["self_anchor"]["seconds"] > 0
