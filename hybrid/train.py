@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--preset",
         choices=list(PRESETS),
-        help="paper (the paper's setting, for GPUs), cpu (128x96, about 45 minutes on 2 CPU cores), smoke "
+        help="paper (the paper's setting, for GPUs), cpu (128x96, about 30 minutes on 2 CPU cores), smoke "
         "(seconds, for tests); required for a new run, a resumed run keeps its own",
     )
     p.add_argument(
