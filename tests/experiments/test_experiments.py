@@ -265,7 +265,11 @@ def test_self_calibration(tmp_path):
     report = self_calibration.main(args + ["--sinus", "", "--out", str(tmp_path / "s.json")])
     (row,) = report["rows"]
     assert row["model"] == "SIMPLE_PINHOLE" and row["kind"] == "rendered"
-    assert row["ok"] is False or (row["fx_true"] > 0 and abs(row["focal_error"]) < 10)
+    # On 12 realistic low-texture frames COLMAP may fail or self-calibrate far off (a 49x focal length was
+    # seen); the smoke test checks the row, not COLMAP's accuracy.
+    assert row["ok"] is False or (
+        row["fx_true"] > 0 and row["focal_error"] == pytest.approx(row["fx"] / row["fx_true"] - 1)
+    )
     assert report["summary"]["SIMPLE_PINHOLE rendered"]["runs"] == 1
 
 
