@@ -35,9 +35,10 @@ logger = logging.getLogger(__name__)
 # What experiments/self_calibration.py measured (experiments/results/self_calibration.json), quoted with
 # every estimate so that a user knows how far to trust it.
 MEASURED_ACCURACY = (
-    "on 4 rendered test sequences (30 frames, 320x256, endoscopic texture) the focal length came within "
-    "1-14% of the truth (median 6%) with SIMPLE_PINHOLE (SIMPLE_RADIAL: 0.3-32%, median 10%); on the real "
-    "sinus frames, whose camera barely moves, it was 6 times too long"
+    "on 4 realistic rendered test sequences (30 frames, 320x256) the focal length came within 7-18% of the "
+    "truth on 3 and 19 times too long on the fourth, where only 5 frames registered (SIMPLE_PINHOLE; "
+    "SIMPLE_RADIAL: 5-135%, one failure); on the real sinus frames, whose camera barely moves, it was 6.8 "
+    "times too long"
 )
 PLAUSIBLE_HFOV_DEG = (45.0, 150.0)  # endoscopes see 70-140 degrees; outside this the estimate is suspect
 PRIOR_HFOV_DEG = 80.0  # the fallback: the field of view's width spans this many degrees
