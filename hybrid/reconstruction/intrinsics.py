@@ -41,6 +41,7 @@ MEASURED_ACCURACY = (
     "times too long"
 )
 PLAUSIBLE_HFOV_DEG = (45.0, 150.0)  # endoscopes see 70-140 degrees; outside this the estimate is suspect
+MIN_REGISTERED_FRACTION = 0.5  # fewer registered frames: the estimate comes with a warning
 PRIOR_HFOV_DEG = 80.0  # the fallback: the field of view's width spans this many degrees
 
 
@@ -141,6 +142,12 @@ def estimate_intrinsics(
             f"the estimated horizontal field of view, {hfov:.0f} degrees, is outside what endoscopes see "
             f"({lo:.0f}-{hi:.0f}): the estimate is probably wrong (too little camera motion?); provide "
             "intrinsics.txt"
+        )
+    elif len(res.registered) < MIN_REGISTERED_FRACTION * len(indices):
+        info["warning"] = (
+            f"COLMAP registered only {len(res.registered)} of {len(indices)} frames: the focal length rests on "
+            "few views and may be far off (on a rendered sequence with 5 of 30 it was 19 times too long); "
+            "provide intrinsics.txt"
         )
     elif camera_model == "SIMPLE_RADIAL" and abs(float(res.extra_params[0])) > 0.05:
         info["warning"] = (

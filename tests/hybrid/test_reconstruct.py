@@ -366,6 +366,21 @@ def test_prior_intrinsics_span_the_view():
     np.testing.assert_allclose(K, [[f, 0, 79.5], [0, f, 44.5], [0, 0, 1]])
 
 
+def test_an_estimate_from_few_registered_frames_comes_with_a_warning(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from hybrid.reconstruction import intrinsics
+
+    K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])  # a plausible 65-degree view
+    fake = SimpleNamespace(registered=[0, 1, 2, 3], K=K, camera_params=[100.0, 63.5, 47.5], extra_params=[])
+    monkeypatch.setattr(intrinsics, "run_colmap", lambda frames, *a, **k: (list(frames), fake)[1])
+    seq = Sequence(images=np.zeros((10, 96, 128, 3), np.uint8), K=None)
+    _, info = intrinsics.estimate_intrinsics(seq, tmp_path)
+    assert info["plausible"] and "registered only 4 of 10 frames" in info["warning"]
+    fake.registered = list(range(6))
+    assert "warning" not in intrinsics.estimate_intrinsics(seq, tmp_path)[1]
+
+
 def test_estimate_intrinsics_falls_back_to_the_prior_with_one_warning(tmp_path, capfd):
     """Frames COLMAP cannot use: the prior, said once; none of COLMAP's own lines reach the terminal."""
     yy, xx = np.mgrid[:96, :128]
