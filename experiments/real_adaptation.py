@@ -33,6 +33,8 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "teacher_anchor_0.02": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0.02")),
     "no_anchor": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0")),
     "run_losses_teacher_anchor": ("teacher", ()),
+    # more parallax per triplet on a slow camera: frames t-k, t, t+k with k up to 6 (the run's own: 3)
+    "teacher_anchor_steps6": ("teacher", (*PAPER_LOSSES, "data.frame_step_max=6")),
 }
 
 
