@@ -51,7 +51,7 @@ from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
 from hybrid.reconstruction.intrinsics import estimate_intrinsics
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
-from hybrid.report import cloud_figure, colorize_depth, trajectory_figure
+from hybrid.report import cloud_figure, colorize_depth, image_grid, trajectory_figure
 from hybrid.training.adapt import ADAPT_OVERRIDES, AdaptOptions, adapt_student
 from hybrid.training.adapt import MIN_FRAMES as ADAPT_MIN_FRAMES
 from learning.inference import parse_lookup
@@ -190,7 +190,12 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         plan = plan_frames(seq, width, height)
         adaptation = None
         if opts.adapt is not None:
+            before = loaded.model
             loaded, adaptation = _adapt(loaded, seq, opts, tmp, out, device)
+            cv2.imwrite(
+                str(tmp / ADAPT_DIR / "before_after.png"),
+                cv2.cvtColor(_before_after(before, loaded.model, plan, device), cv2.COLOR_RGB2BGR),
+            )
         info = _run_and_write(
             seq, plan, loaded, V, lookup, opts, tmp, device, warnings, intrinsics, path, wall0, adaptation
         )
@@ -229,6 +234,26 @@ def _adapt(
     final = (Path(out) / ADAPT_DIR / "student.pt").absolute()
     adapted = replace(loaded, model=result.model, source="adapted", checkpoint=final)
     return adapted, summary
+
+
+@torch.no_grad()
+def _before_after(
+    before: torch.nn.Module, after: torch.nn.Module, plan: FramePlan, device: torch.device, count: int = 4
+) -> np.ndarray:
+    """Frames (top), their single-frame depth before adaptation (middle) and after it (bottom), each depth map
+    coloured on its own 2-98 percentile range (the two models' scales differ), at the network's size."""
+    n = len(plan.net_sequence)
+    picks = np.unique(np.linspace(0, n - 1, min(n, count)).round().astype(int))
+    K = torch.from_numpy(plan.K_net).float()[None].to(device)
+    rows: list[list[np.ndarray]] = [[], [], []]
+    for i in picks:
+        image = plan.network_image(int(i))
+        x = torch.from_numpy(image).permute(2, 0, 1).float()[None].to(device) / 255
+        rows[0].append(image)
+        for row, model in ((rows[1], before), (rows[2], after)):
+            depth = model.eval()(x, None, None, K)["depth"][0, 0].cpu().numpy()
+            row.append(colorize_depth(depth, mask=plan.net_sequence.mask))
+    return image_grid(rows[0] + rows[1] + rows[2], cols=len(picks))
 
 
 def _lookup_summary(inference) -> dict:

@@ -28,6 +28,7 @@ OUTPUT_FILES = (
     ("reconstruction.json", "settings, timings, warnings, the model used"),
     ("adapt/student.pt", "the student adapted to this sequence (--adapt): pass it to --checkpoint"),
     ("adapt/log.jsonl", "the adaptation's losses, step by step"),
+    ("adapt/before_after.png", "depth before and after the adaptation"),
     ("metrics.json", "the evaluation's metrics (hybrid.evaluate)"),
     ("colmap/", "COLMAP's own reconstruction (hybrid.evaluate --colmap)"),
     ("preview.png", "frames and depth"),
@@ -87,6 +88,12 @@ def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
             ("cross-teaching weight", a["cross_teaching"]),
         ] + [("note", n) for n in a.get("notes", [])]
         rep.table(["adaptation (self-supervised, no ground truth)", "value"], rows)
+        if (recon_dir / "adapt" / "before_after.png").is_file():
+            rep.image(
+                (recon_dir / "adapt" / "before_after.png").read_bytes(),
+                "frames (top), single-frame depth before adaptation (middle) and after (bottom); each map on "
+                "its own colour range, bright = near",
+            )
     rep.heading("Files", 2)
     rep.links([(name, what) for name, what in OUTPUT_FILES if (recon_dir / name).exists()])
     if (recon_dir / "preview.png").is_file():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -129,6 +130,8 @@ def test_reconstruct_adapt_writes_the_adapted_checkpoint_and_the_figures(world, 
     assert info["model"]["source"] == "adapted"
     html = (out / "report.html").read_text()
     assert "Adaptation" in html and f"{a['photometric_before']:.4f}" in html
+    picture = cv2.imread(str(out / "adapt" / "before_after.png"))
+    assert picture is not None and picture.shape[0] > 3 * 64 and "depth before adaptation" in html
 
 
 @pytest.mark.parametrize("case", ["zero steps", "too short", "teacher checkpoint"])
