@@ -143,11 +143,13 @@ def _prepare_images(
     work_dir: Path,
     image_names: Sequence[str] | None,
     mask_saturated: bool = False,
+    mask: np.ndarray | None = None,
 ) -> tuple[Path, list[str], tuple[int, int]]:
     """The image folder COLMAP reads, the frame names in order, and the image size (W, H).
 
     Frames given as arrays are written one at a time as they come, so a generator keeps memory bounded; with
-    ``mask_saturated`` each gets its :func:`saturation_mask` as ``work_dir/masks/NAME.png``.
+    ``mask_saturated`` each gets its :func:`saturation_mask`, within ``mask`` (the field of view) when given,
+    as ``work_dir/masks/NAME.png``.
     """
     if isinstance(images, (str, os.PathLike)):
         folder = Path(images)
@@ -183,7 +185,12 @@ def _prepare_images(
         name = given_names[i] if given_names is not None else f"{i:06d}.png"
         cv2.imwrite(str(folder / name), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
         if mask_saturated:
-            cv2.imwrite(str(work_dir / "masks" / f"{name}.png"), saturation_mask(im).astype(np.uint8) * 255)
+            keep = saturation_mask(im)
+            if mask is not None:
+                if mask.shape[:2] != (h, w):
+                    raise ValueError(f"mask must be {(h, w)}, got {mask.shape}")
+                keep &= mask.astype(bool)
+            cv2.imwrite(str(work_dir / "masks" / f"{name}.png"), keep.astype(np.uint8) * 255)
         names.append(name)
     if count == 0:
         raise ValueError("no images given")
@@ -317,7 +324,9 @@ def run_colmap(
         work_dir.mkdir(parents=True, exist_ok=True)
         if mask_saturated and isinstance(images, (str, os.PathLike)):
             raise ValueError("mask_saturated needs the frames as arrays, not a folder")
-        image_dir, names, (w, h) = _prepare_images(images, work_dir, image_names, mask_saturated)
+        if mask is not None:
+            mask = np.asarray(mask)
+        image_dir, names, (w, h) = _prepare_images(images, work_dir, image_names, mask_saturated, mask)
         n = len(names)
         database_path = work_dir / "database.db"
         for stale in (database_path, work_dir / "database.db-wal", work_dir / "database.db-shm"):
@@ -328,20 +337,14 @@ def run_colmap(
         reader.camera_model = camera_model
         if params is not None:  # otherwise COLMAP's prior from the image size
             reader.camera_params = ",".join(f"{p:.10g}" for p in params)
-        if mask is not None:
-            mask = np.asarray(mask)
+        if mask_saturated:  # one mask per frame, the field of view within it (written with the frames)
+            reader.mask_path = str(work_dir / "masks")  # COLMAP reads masks/NAME.png for image NAME
+        elif mask is not None:
             if mask.shape[:2] != (h, w):
                 raise ValueError(f"mask must be {(h, w)}, got {mask.shape}")
-            if mask_saturated:  # one mask per frame: the field of view and the frame's highlights
-                for name in names:
-                    path = work_dir / "masks" / f"{name}.png"
-                    cv2.imwrite(str(path), np.where(mask.astype(bool), cv2.imread(str(path), 0), 0))
-            else:
-                mask_path = work_dir / "camera_mask.png"
-                cv2.imwrite(str(mask_path), np.where(mask.astype(bool), 255, 0).astype(np.uint8))
-                reader.camera_mask_path = str(mask_path)  # COLMAP: features on black mask pixels are dropped
-        if mask_saturated:
-            reader.mask_path = str(work_dir / "masks")  # COLMAP reads masks/NAME.png for image NAME
+            mask_path = work_dir / "camera_mask.png"
+            cv2.imwrite(str(mask_path), np.where(mask.astype(bool), 255, 0).astype(np.uint8))
+            reader.camera_mask_path = str(mask_path)  # COLMAP: features on black mask pixels are dropped
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = num_threads
         extraction.sift.max_num_features = max_num_features

@@ -235,13 +235,18 @@ def sparse_scores(
     depth_of: Callable[[int], np.ndarray],
     points: dict[int, tuple[np.ndarray, np.ndarray]],
     min_points: int = 5,
+    with_constant: bool = False,
 ) -> dict:
     """``sparse_depth_agreement`` over frames, one depth map in memory at a time.
 
-    points: ``{frame: (xy M,2 in pixels of the depth maps, z M)}``. Returns the ``evaluate_depth`` shape.
+    points: ``{frame: (xy M,2 in pixels of the depth maps, z M)}``. Returns the ``evaluate_depth`` shape;
+    ``with_constant`` adds ``"constant"``: the same for one depth wherever the map predicts (the baseline a
+    depth map must beat), from the same read of each map.
     """
-    per_frame: dict[str, list[float]] = {k: [] for k in DEPTH_METRIC_KEYS}
-    ratios, used, skipped = [], [], 0
+    kinds = ("prediction", "constant") if with_constant else ("prediction",)
+    per_frame = {kind: {k: [] for k in DEPTH_METRIC_KEYS} for kind in kinds}
+    ratios: dict[str, list[float]] = {kind: [] for kind in kinds}
+    used, skipped = [], 0
     for i in sorted(points):
         xy, z = points[i]
         depth = depth_of(i)
@@ -249,18 +254,25 @@ def sparse_scores(
         if keep.sum() < min_points:
             skipped += 1
             continue
-        r = sparse_depth_agreement([depth], [xy[keep]], [z[keep]], min_points, return_per_frame=True)
-        for k in DEPTH_METRIC_KEYS:
-            per_frame[k].append(r["per_frame"][k][0])
-        ratios.append(r["scale_ratio"]["median"])
+        maps = {"prediction": depth, "constant": (np.asarray(depth) > 0).astype(np.float32)}
+        for kind in kinds:
+            r = sparse_depth_agreement([maps[kind]], [xy[keep]], [z[keep]], min_points, return_per_frame=True)
+            for k in DEPTH_METRIC_KEYS:
+                per_frame[kind][k].append(r["per_frame"][k][0])
+            ratios[kind].append(r["scale_ratio"]["median"])
         used.append(i)
     if not used:
         raise ValueError(f"no frame has {min_points} or more points inside the predicted depth")
-    out = summarize(per_frame)
-    r = np.asarray(ratios)
-    out.update(
-        n_frames=len(used),
-        n_skipped=skipped,
-        scale_ratio={"median": float(np.median(r)), "std": float(np.std(r / np.median(r)))},
-    )
-    return out
+    outs = {}
+    for kind in kinds:
+        out = summarize(per_frame[kind])
+        r = np.asarray(ratios[kind])
+        out.update(
+            n_frames=len(used),
+            n_skipped=skipped,
+            scale_ratio={"median": float(np.median(r)), "std": float(np.std(r / np.median(r)))},
+        )
+        outs[kind] = out
+    if with_constant:
+        outs["prediction"]["constant"] = outs["constant"]
+    return outs["prediction"]

@@ -13,8 +13,6 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from hybrid.errors import EvaluationError
 from hybrid.evaluation.cloud import cloud_metrics
 from hybrid.evaluation.colmap import colmap_check
@@ -105,11 +103,9 @@ def evaluate(opts: EvaluateOptions) -> dict:
     if gt.sinus is not None:
         points = sfm_points(gt)
         try:
-            metrics["sfm_depth"] = sparse_scores(rec.depth, points)
+            metrics["sfm_depth"] = sparse_scores(rec.depth, points, with_constant=True)
             # The baseline a depth map must beat: one depth everywhere it predicts (after median scaling).
-            metrics["sfm_depth_constant"] = sparse_scores(
-                lambda i: (rec.depth(i) > 0).astype(np.float32), points
-            )
+            metrics["sfm_depth_constant"] = metrics["sfm_depth"].pop("constant")
         except ValueError as e:
             notes.append(f"depth agreement at the SfM points not computed: {e}")
 

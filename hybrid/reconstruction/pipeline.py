@@ -52,8 +52,7 @@ from hybrid.reconstruction.intrinsics import estimate_intrinsics
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
 from hybrid.report import cloud_figure, colorize_depth, image_grid, trajectory_figure
-from hybrid.training.adapt import ADAPT_OVERRIDES, AdaptOptions, adapt_student
-from hybrid.training.adapt import MIN_FRAMES as ADAPT_MIN_FRAMES
+from hybrid.training.adapt import ADAPT_OVERRIDES, AdaptOptions, adapt_student, check_adaptable
 from learning.inference import parse_lookup
 
 __all__ = ["REFINE_DEFAULT", "ReconstructOptions", "default_out_dir", "reconstruct"]
@@ -134,13 +133,7 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     if seq.K is None and not opts.estimate_intrinsics:
         raise ReconstructionError(_missing_intrinsics_message(seq, path))
     if opts.adapt is not None:
-        if opts.adapt < 1:
-            raise ReconstructionError(f"--adapt takes a number of steps >= 1, got {opts.adapt}")
-        if len(seq) < ADAPT_MIN_FRAMES:
-            raise ReconstructionError(
-                f"{path}: {len(seq)} frames; --adapt needs at least {ADAPT_MIN_FRAMES} (triplets t-1, t, t+1 "
-                "to fit to); leave out --adapt"
-            )
+        check_adaptable(opts.adapt, len(seq), path)  # before any work
 
     device = pick_device(opts.device)
     loaded = load_model(opts.checkpoint, device, opts.default_weights)

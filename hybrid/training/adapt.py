@@ -32,6 +32,7 @@ from hybrid.data.sequence import Sequence
 from hybrid.errors import TrainingError
 from hybrid.models import load_teacher, loss_weights
 from hybrid.training.loop import Dist, Loop, total_steps
+from hybrid.training.run import TEACHER_FILE, build_dataset
 from hybrid.training.stages import StudentStep
 from learning.losses import min_reprojection_loss
 from learning.model import MultiFrameDepthModel
@@ -42,6 +43,7 @@ __all__ = [
     "AdaptOptions",
     "AdaptResult",
     "adapt_student",
+    "check_adaptable",
     "find_teacher",
     "photometric_error",
     "probe_dataset",
@@ -52,7 +54,6 @@ logger = logging.getLogger(__name__)
 
 ADAPT_OVERRIDES = ("loss.pose_prior=0", "loss.pose_prior_in_photometric=false")
 MIN_FRAMES = 5  # fewer frames give too few triplets to fit a network to without overfitting them at once
-TEACHER_FILE = "teacher_path.txt"  # hybrid.training.run writes it for a student-only run
 
 
 @dataclass
@@ -104,6 +105,18 @@ class AdaptResult:
     model: MultiFrameDepthModel
     checkpoint: Path
     summary: dict
+
+
+def check_adaptable(steps: int, num_frames: int, where: object) -> None:
+    """TrainingError unless ``steps`` >= 1 and the sequence at ``where`` has ``MIN_FRAMES`` frames or more
+    (``hybrid.reconstruct`` asks this before any work, the library call again)."""
+    if steps < 1:
+        raise TrainingError(f"--adapt takes a number of steps >= 1, got {steps}")
+    if num_frames < MIN_FRAMES:
+        raise TrainingError(
+            f"{where}: {num_frames} frames; --adapt needs at least {MIN_FRAMES} (triplets t-1, t, t+1 to fit "
+            "to); leave out --adapt"
+        )
 
 
 def find_teacher(checkpoint: Path) -> Path | None:
@@ -184,13 +197,7 @@ def adapt_student(
     ``checkpoint``: where the weights came from, to find the run's teacher when ``opts.teacher`` is None.
     Raises TrainingError for a step count below 1 or a sequence shorter than ``MIN_FRAMES``.
     """
-    if opts.steps < 1:
-        raise TrainingError(f"--adapt takes a number of steps >= 1, got {opts.steps}")
-    if len(seq) < MIN_FRAMES:
-        raise TrainingError(
-            f"{seq.source or seq.name}: {len(seq)} frames; adaptation needs at least {MIN_FRAMES} "
-            "(triplets t-1, t, t+1 to fit to)"
-        )
+    check_adaptable(opts.steps, len(seq), seq.source or seq.name)
     t0 = time.perf_counter()
     cfg = apply_overrides(copy.deepcopy(cfg), list(opts.overrides))
     cfg.seed = opts.seed
@@ -226,19 +233,7 @@ def adapt_student(
 
     adapted = copy.deepcopy(model).to(device)
     adapted.train()
-    dataset = TripletDataset(
-        [seq],
-        cfg.data.width,
-        cfg.data.height,
-        num_lookup=cfg.data.num_lookup,
-        static_prob=cfg.data.static_prob,
-        zero_cv_prob=cfg.data.zero_cv_prob,
-        color_aug=cfg.data.color_aug,
-        num_keypoints=cfg.model.num_keypoints if cfg.model.patch != "pixel" else 0,
-        seed=cfg.seed,
-        frame_step_max=cfg.data.frame_step_max,
-        pose_prior=cfg.loss.pose_prior > 0,
-    )
+    dataset = build_dataset([seq], cfg)
     if cfg.loss.cross_teaching > 0 and opts.anchor == "self":
         teacher = FrozenAnchor(model, dataset.sequences[0].K).to(device)
         notes.append("cross-teaching toward the student as it was before adapting (anchor: self)")

@@ -1,48 +1,22 @@
 """The generator's defaults pass ``tools/frame_stats.py`` (../shared) inside the envelope of real sinus
 frames (DESIGN.md): two seeds of each family, at the default size. Skipped without ../shared."""
 
-import contextlib
-import importlib.util
-import io
-import re
-from pathlib import Path
-
-import cv2
 import numpy as np
 import pytest
 
+from experiments.frame_realism import ENVELOPE, TOOL, load_tool, measure, write_frames
 from geometry.synthetic import render_sequence
-
-TOOL = Path(__file__).resolve().parents[3].parent / "shared" / "tools" / "frame_stats.py"
-ENVELOPE = {
-    "r/g": (1.62, 1.72),
-    "sat": (0.006, 0.028),
-    "dark": (0.027, 0.07),
-    "flat": (0.5, 0.6),
-    "flicker": (0.048, 0.135),
-}
 
 
 @pytest.fixture(scope="module")
 def frame_stats():
     if not TOOL.is_file():
         pytest.skip(f"{TOOL} is not here")
-    spec = importlib.util.spec_from_file_location("frame_stats", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_tool(TOOL)
 
 
-def _measure(tool, images, folder: Path) -> dict:
-    (folder / "images").mkdir(parents=True)
-    for i, im in enumerate(images):
-        cv2.imwrite(str(folder / "images" / f"{i:06d}.png"), im[:, :, ::-1])
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        tool.stats(str(folder))
-    return {
-        k: float(v) for k, v in re.findall(r"([a-z][a-z/0-9]*)=([-0-9.]+)", out.getvalue().split(": ", 1)[1])
-    }
+def _measure(tool, images, folder):
+    return measure(tool, write_frames(folder, images, None))
 
 
 @pytest.mark.parametrize("family", ["lumen", "surface"])
