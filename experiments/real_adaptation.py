@@ -26,15 +26,23 @@ from hybrid.training.adapt import ADAPT_OVERRIDES
 
 SINUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "sinus-liu-seg13"
 PAPER_LOSSES = ADAPT_OVERRIDES  # the two-view pose prior off
-# name -> (anchor, config keys of the adaptation)
-VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "teacher_anchor": ("teacher", PAPER_LOSSES),
-    "self_anchor": ("self", PAPER_LOSSES),
-    "teacher_anchor_0.02": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0.02")),
-    "no_anchor": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0")),
-    "run_losses_teacher_anchor": ("teacher", ()),
+# name -> (anchor, config keys of the adaptation, COLMAP anchor weights (pose, depth) or None for none)
+VARIANTS: dict[str, tuple[str, tuple[str, ...], tuple[float, float] | None]] = {
+    "teacher_anchor": ("teacher", PAPER_LOSSES, None),
+    "self_anchor": ("self", PAPER_LOSSES, None),
+    "teacher_anchor_0.02": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0.02"), None),
+    "no_anchor": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0"), None),
+    "run_losses_teacher_anchor": ("teacher", (), None),
     # more parallax per triplet on a slow camera: frames t-k, t, t+k with k up to 6 (the run's own: 3)
-    "teacher_anchor_steps6": ("teacher", (*PAPER_LOSSES, "data.frame_step_max=6")),
+    "teacher_anchor_steps6": ("teacher", (*PAPER_LOSSES, "data.frame_step_max=6"), None),
+    # the sequence's own COLMAP reconstruction as pose prior and sparse depth target (the default of --adapt)
+    "sfm": ("teacher", PAPER_LOSSES, (1.0, 1.0)),
+    "sfm_pose_only": ("teacher", PAPER_LOSSES, (1.0, 0.0)),
+    "sfm_depth_only": ("teacher", PAPER_LOSSES, (0.0, 1.0)),
+    "sfm_self_anchor": ("self", PAPER_LOSSES, (1.0, 1.0)),
+    "sfm_depth5": ("teacher", PAPER_LOSSES, (1.0, 5.0)),
+    "sfm_pose5": ("teacher", PAPER_LOSSES, (5.0, 1.0)),
+    "sfm_cross_teaching_0.1": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0.1"), (1.0, 1.0)),
 }
 
 
@@ -75,7 +83,7 @@ def run(
         reconstruct(ReconstructOptions(checkpoint=student, out=Path(tmp) / "student", **base))
         rows["student"] = _row(Path(tmp) / "student", sequence, colmap)
         for name in variants:
-            anchor, keys = VARIANTS[name]
+            anchor, keys, sfm = VARIANTS[name]
             rec = Path(tmp) / name
             info = reconstruct(
                 ReconstructOptions(
@@ -85,6 +93,8 @@ def run(
                     adapt_teacher=teacher,
                     adapt_anchor=anchor,
                     adapt_overrides=keys,
+                    adapt_sfm=sfm is not None,
+                    adapt_sfm_weights=sfm or (0.0, 0.0),
                     **base,
                 )
             )
@@ -93,6 +103,8 @@ def run(
                 **_row(rec, sequence, False),
                 "anchor": anchor,
                 "config": list(keys),
+                "sfm_weights": list(sfm) if sfm else None,
+                "sfm": a.get("sfm"),
                 "photometric_before": a["photometric_before"],
                 "photometric_after": a["photometric_after"],
                 "seconds": a["seconds"],

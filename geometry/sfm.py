@@ -107,6 +107,21 @@ class SfmResult:
         cam = (self.points[idx] - T[:3, 3]) @ T[:3, :3]  # R^T (X - c) as row vectors
         return xy, cam[:, 2]
 
+    def inlier_observations(self, i: int, factor: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frame i's observations without gross depth outliers: pixel positions ``M,2``, depths ``M`` and
+        point rows ``M``, dropping depths outside [median / factor, factor x median] of the frame.
+
+        COLMAP keeps a few points triangulated far in front of or behind the surface with a small
+        reprojection error; as depth references they would dominate any per-frame median-scaled score.
+        """
+        xy, z = self.observation_depths(i)
+        idx = self.observations[i][1]
+        if len(z) == 0:
+            return xy, z, np.zeros(0, np.int64)
+        med = np.median(z)
+        keep = (z > med / factor) & (z < med * factor)
+        return xy[keep], z[keep], np.asarray(idx)[keep]
+
 
 def _natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]

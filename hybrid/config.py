@@ -88,6 +88,9 @@ class LossConfig:
     # Not in the paper: the photometric term warps with the two-view pose, its length fitted to the depth
     # (needs pose_prior > 0, which computes the prior).
     pose_prior_in_photometric: bool = False
+    # Not in the paper: the scale-free pull toward the sequence's own COLMAP depths at its sparse points
+    # (learning.losses.sparse_depth_loss); per-video adaptation with its SfM anchor only (hybrid.training.adapt).
+    sparse_depth: float = LossWeights.sparse_depth
     # ManyDepth's consistency mask: cross-teaching only where the cost volume is not trusted, the photometric
     # term only where it is (learning.losses.cost_volume_trust); False = the paper's dense cross-teaching
     consistency_mask: bool = False

@@ -134,6 +134,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="a config key for the adaptation, e.g. loss.cross_teaching=1 (repeatable; replaces the default "
         f"{' '.join(ADAPT_OVERRIDES)})",
     )
+    p.add_argument(
+        "--adapt-sfm",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="reconstruct the sequence with COLMAP first and adapt toward its poses and sparse depths, taken "
+        "from the video itself (default: on; without a reconstruction the adaptation goes on without them "
+        "and says so)",
+    )
+    p.add_argument(
+        "--adapt-sfm-weights",
+        type=float,
+        nargs=2,
+        default=(1.0, 1.0),
+        metavar=("POSE", "DEPTH"),
+        help="loss weights of the COLMAP pose prior and of its sparse depths (default: 1 1)",
+    )
     p.add_argument("--device", choices=["cpu", "cuda", "mps"], help="default: cuda, then mps, then cpu")
     p.add_argument(
         "--overwrite",
@@ -161,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         adapt_teacher=args.adapt_teacher,
         adapt_overrides=args.adapt_overrides,
         adapt_anchor=args.adapt_anchor,
+        adapt_sfm=args.adapt_sfm,
+        adapt_sfm_weights=tuple(args.adapt_sfm_weights),
         device=args.device,
         overwrite=args.overwrite,
         progress=not args.quiet,

@@ -3,7 +3,8 @@ that read it (``learning.model``, ``learning.teacher``) and the tests.
 
 A batch is a dict of tensors collated from samples; a sample's shapes are the batch's without the leading
 ``B``. Symbols: ``B`` batch, ``F`` frames (target first, then t-1, t+1, further lookup frames), ``S`` loss
-sources (t-1, t+1), ``V`` cost-volume lookup frames, ``N`` keypoints, ``P`` pose-prior correspondences,
+sources (t-1, t+1), ``V`` cost-volume lookup frames, ``N`` keypoints, ``P`` pose-prior correspondences, ``Q`` sparse
+structure-from-motion points,
 ``H, W`` the network's input size. Networks see ``images_aug``; losses compare ``images``.
 
 ``depth_gt`` is always present (zeros where a sequence has no depth) with ``depth_gt_valid``, so that a batch
@@ -26,6 +27,7 @@ __all__ = [
     "MODEL_KEYS",
     "KEYPOINT_KEYS",
     "POSE_PRIOR_KEYS",
+    "SPARSE_KEYS",
     "check_batch",
 ]
 
@@ -63,6 +65,11 @@ BATCH_FIELDS: dict[str, BatchField] = {
     "pose_prior_valid": BatchField("B,S", "bool", "the two-view check trusts the pose", True),
     "pose_prior_points": BatchField("B,S,2,P,2", "float", "its correspondences: target, source pixels", True),
     "pose_prior_weights": BatchField("B,S,P", "float", "1 for a correspondence, 0 for padding", True),
+    "sparse_xy": BatchField("B,Q,2", "float", "structure-from-motion points seen in the target (x, y)", True),
+    "sparse_depth": BatchField(
+        "B,Q", "float", "their depths in the target, in the reconstruction's unit", True
+    ),
+    "sparse_valid": BatchField("B,Q", "bool", "which points are real (not padding)", True),
     "pose_gt": BatchField("B,S,4,4", "float", "ground-truth src_from_tgt of the loss sources (probes)", True),
     "pose_gt_valid": BatchField("B,S", "bool", "the sequence has ground-truth poses", True),
 }
@@ -82,6 +89,7 @@ MODEL_KEYS = (
 )
 KEYPOINT_KEYS = ("keypoints_xy", "keypoints_valid")
 POSE_PRIOR_KEYS = ("pose_prior", "pose_prior_valid", "pose_prior_points", "pose_prior_weights")
+SPARSE_KEYS = ("sparse_xy", "sparse_depth", "sparse_valid")
 
 _KINDS = {
     "float": lambda t: t.is_floating_point(),

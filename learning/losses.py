@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from geometry.photometric import edge_aware_smoothness, photometric_error
 
@@ -29,13 +30,22 @@ __all__ = [
     "scale_band_loss",
     "pose_prior_loss",
     "pose_fit_loss",
+    "sparse_depth_loss",
     "min_reprojection_loss",
     "total_loss",
 ]
 
 _EPS = 1e-7
 
-TERM_NAMES = ("patch", "cross_teaching", "self_teaching", "smoothness", "scale_band", "pose_prior")
+TERM_NAMES = (
+    "patch",
+    "cross_teaching",
+    "self_teaching",
+    "smoothness",
+    "scale_band",
+    "pose_prior",
+    "sparse_depth",
+)
 
 
 @dataclass(frozen=True)
@@ -46,7 +56,9 @@ class LossWeights:
     ``patch`` weighs the photometric term, whatever its form (``learning.model.ModelSettings.patch``);
     ``scale_band`` the gauge term :func:`scale_band_loss` (not in the paper); ``pose_prior`` the pull of the
     PoseNet toward classical two-view poses (:func:`pose_prior_loss` / :func:`pose_fit_loss`; not in the
-    paper). The defaults are the paper's (DESIGN.md point 7).
+    paper); ``sparse_depth`` the scale-free pull toward a structure-from-motion reconstruction's sparse depths
+    (:func:`sparse_depth_loss`; not in the paper, per-video adaptation only). The defaults are the paper's
+    (DESIGN.md point 7).
     """
 
     patch: float = 1.0
@@ -55,6 +67,7 @@ class LossWeights:
     smoothness: float = 1e-4
     scale_band: float = 0.0
     pose_prior: float = 0.0
+    sparse_depth: float = 0.0
 
     def __post_init__(self) -> None:
         bad = {name: getattr(self, name) for name in TERM_NAMES if not getattr(self, name) >= 0}
@@ -279,6 +292,46 @@ def pose_fit_loss(
     gap = (length - fitted[..., :3, 3].norm(dim=-1).clamp(min=_EPS).log().detach()).abs()
     weight = torch.ones_like(gap) if trusted is None else trusted.to(gap.dtype)
     return chords + (gap * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def sparse_depth_loss(
+    depth: torch.Tensor,
+    points_xy: torch.Tensor,
+    points_depth: torch.Tensor,
+    points_valid: torch.Tensor,
+    min_points: int = 5,
+) -> torch.Tensor:
+    """Scale-free L1 gap between ``depth`` and sparse reference depths of an arbitrary unit (e.g. COLMAP's).
+
+    Per image, the log ratio ``r = log d(x) - log z`` at each valid point (``d`` sampled bilinearly, pixel
+    centres at integers) is compared with its median over the image: the loss is the mean ``|r - median r|``,
+    0 for a depth map that is the reference times any one factor. The median is detached, so the term shapes
+    the depth map and leaves its scale to the other terms. Images with fewer than ``min_points`` valid points
+    do not count.
+
+    Args: depth ``B,1,H,W`` (positive); points_xy ``B,N,2`` (x, y in pixels of ``depth``); points_depth
+    ``B,N``; points_valid ``B,N`` bool. Returns a scalar (0 with a graph when no image counts).
+    """
+    _check_depth("depth", depth)
+    B, _, H, W = depth.shape
+    if points_xy.shape[:1] != (B,) or points_xy.ndim != 3 or points_xy.shape[-1] != 2:
+        raise ValueError(f"points_xy must be {B},N,2, got {tuple(points_xy.shape)}")
+    if points_depth.shape != points_xy.shape[:2] or points_valid.shape != points_xy.shape[:2]:
+        raise ValueError(
+            f"points_depth and points_valid must be {tuple(points_xy.shape[:2])}, got "
+            f"{tuple(points_depth.shape)} and {tuple(points_valid.shape)}"
+        )
+    x, y = points_xy[..., 0], points_xy[..., 1]
+    inside = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
+    valid = points_valid.bool() & inside & (points_depth > 0)
+    grid = torch.stack([x / max(W - 1, 1) * 2 - 1, y / max(H - 1, 1) * 2 - 1], -1).to(depth.dtype)
+    d = F.grid_sample(depth, grid[:, :, None], align_corners=True)[:, 0, :, 0]  # B,N
+    ratio = d.clamp(min=_EPS).log() - points_depth.to(depth.dtype).clamp(min=_EPS).log()
+    centre = ratio.detach().masked_fill(~valid, float("nan")).nanmedian(dim=1).values  # B
+    gap = (ratio - torch.nan_to_num(centre)[:, None]).abs()
+    counts = valid.sum(1, keepdim=True)
+    weight = (valid & (counts >= min_points)).to(depth.dtype)
+    return _masked_mean(gap, weight)
 
 
 def min_reprojection_loss(

@@ -1,7 +1,7 @@
 """The paper's multi-frame model and its training step, written as a pipeline.
 
 predict poses -> build the cost volume -> predict depth -> synthesise views (patch / pixel photometric
-loss) -> smoothness -> gauge term on the depth scale -> pose prior -> cross-teaching against the frozen
+loss) -> smoothness -> gauge term on the depth scale -> pose prior -> sparse SfM depth (adaptation only) -> cross-teaching against the frozen
 single-frame teacher -> self-teaching against the depth from appearance-simulated frames -> weighted total.
 
 The batch is the contract of :mod:`learning.batch`. Networks see the colour-augmented frames; losses compare
@@ -20,7 +20,7 @@ from geometry.two_view import fitted_priors
 from geometry.warp import warp_image
 from learning import defaults
 from learning.appearance import AppearanceSimulator
-from learning.batch import KEYPOINT_KEYS, MODEL_KEYS, POSE_PRIOR_KEYS, check_batch
+from learning.batch import KEYPOINT_KEYS, MODEL_KEYS, POSE_PRIOR_KEYS, SPARSE_KEYS, check_batch
 from learning.cost_volume import lowest_cost_depth
 from learning.depth_net import DepthNet, init_disparity_bias
 from learning.losses import (
@@ -35,6 +35,7 @@ from learning.losses import (
     scale_band_loss,
     self_teaching_loss,
     smoothness_loss,
+    sparse_depth_loss,
     total_loss,
 )
 from learning.patchmatch import LearnablePatchmatch, patch_photometric_loss
@@ -345,7 +346,8 @@ class MultiFrameDepthModel(nn.Module):
         Returns (total, log dict of floats, depth outputs)."""
         weights = weights or LossWeights()
         require = MODEL_KEYS + (KEYPOINT_KEYS if self.settings.patch != "pixel" else ())
-        check_batch(batch, require + (POSE_PRIOR_KEYS if weights.pose_prior > 0 else ()))
+        require += POSE_PRIOR_KEYS if weights.pose_prior > 0 else ()
+        check_batch(batch, require + (SPARSE_KEYS if weights.sparse_depth > 0 else ()))
         images_aug = batch["images_aug"]
         target_aug = images_aug[:, 0]
         K, mask = batch["K"], batch["mask"]
@@ -390,6 +392,10 @@ class MultiFrameDepthModel(nn.Module):
                 terms["pose_prior"] = pose_prior_loss(
                     self.loss_source_poses(batch, poses), batch["pose_prior"], batch["pose_prior_valid"]
                 )
+        if weights.sparse_depth > 0:
+            terms["sparse_depth"] = sparse_depth_loss(
+                outputs["depth"], batch["sparse_xy"], batch["sparse_depth"], batch["sparse_valid"]
+            )
         if weights.cross_teaching > 0:
             if cv_trusted is None:
                 terms["cross_teaching"] = cross_teaching_loss(outputs["depth"], teacher_depth, mask)

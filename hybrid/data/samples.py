@@ -13,6 +13,7 @@ from torch.utils.data import Dataset
 from geometry.keypoints import select_keypoints
 from geometry.two_view import prior_tensors, relative_pose
 from hybrid.data.sequence import Sequence
+from hybrid.data.sfm_anchor import SPARSE_POINTS, SfmAnchor
 from hybrid.errors import SequenceError
 
 __all__ = ["TripletDataset", "color_jitter", "PRIOR_POINTS"]
@@ -106,6 +107,7 @@ class TripletDataset(Dataset):
         self.ground_truth_poses = ground_truth_poses
         self.pose_prior = pose_prior
         self._prior_cache: dict = {}
+        self.sparse_anchors: list[SfmAnchor | None] | None = None
         self.epoch = 0
         self.index = [(s, t) for s, seq in enumerate(self.sequences) for t in range(1, len(seq) - 1)]
         self.offsets = [0, -1, 1] + [-k for k in range(2, num_lookup + 1)]
@@ -116,6 +118,20 @@ class TripletDataset(Dataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
+
+    def attach_sparse_anchors(self, anchors: list[SfmAnchor | None]) -> None:
+        """Use each sequence's own SfM reconstruction (one entry per sequence, in the network frames'
+        pixels; None for none): samples then carry its sparse depths (``sparse_*``), and its relative
+        poses replace the two-view pose prior of that sequence's samples."""
+        if len(anchors) != len(self.sequences):
+            raise ValueError(f"{len(anchors)} anchors for {len(self.sequences)} sequences")
+        for seq, anchor in zip(self.sequences, anchors):
+            if anchor is not None and len(anchor) != len(seq):
+                raise ValueError(
+                    f"{seq.source or seq.name}: the anchor has {len(anchor)} frames, the sequence {len(seq)}"
+                )
+        self.sparse_anchors = list(anchors)
+        self._prior_cache.clear()
 
     def _frame(self, s: int, t: int) -> torch.Tensor:
         key = (s, t)
@@ -129,6 +145,9 @@ class TripletDataset(Dataset):
     def _prior(self, s: int, t: int, j: int, target, source, sample) -> tuple:
         """(src_from_tgt ``4,4``, valid, points ``2,N,2``, weights ``N``) of the pair, cached."""
         key = (s, t, j)
+        anchor = self.sparse_anchors[s] if self.sparse_anchors is not None else None
+        if key not in self._prior_cache and anchor is not None:
+            self._prior_cache[key] = anchor.pose_entries(t, j, PRIOR_POINTS)
         if key not in self._prior_cache:
             est = relative_pose(
                 target.permute(1, 2, 0).numpy(),
@@ -191,6 +210,17 @@ class TripletDataset(Dataset):
             sample["pose_prior_valid"] = torch.tensor([p[1] for p in priors])
             sample["pose_prior_points"] = torch.stack([p[2] for p in priors])
             sample["pose_prior_weights"] = torch.stack([p[3] for p in priors])
+        if self.sparse_anchors is not None:
+            anchor = self.sparse_anchors[s]
+            if anchor is not None:
+                xy, z, ok = anchor.depth_entries(t)
+            else:  # present for every sample, so that batches mixing sequences collate
+                xy, z, ok = (
+                    torch.zeros(SPARSE_POINTS, 2),
+                    torch.zeros(SPARSE_POINTS),
+                    torch.zeros(SPARSE_POINTS, dtype=torch.bool),
+                )
+            sample["sparse_xy"], sample["sparse_depth"], sample["sparse_valid"] = xy, z, ok
         if self.ground_truth_poses:
             T = seq.world_from_camera
             rows = [

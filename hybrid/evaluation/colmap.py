@@ -4,14 +4,15 @@ network's trajectory and depth are compared with it (and COLMAP with the ground 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from geometry.camera import resize_intrinsics
 from geometry.sfm import SfmError, run_colmap, write_colmap_model
 from geometry.trajectory import absolute_trajectory_error, path_length
 from hybrid.data.sequence import Sequence
+from hybrid.data.sfm_anchor import colmap_frames
 from hybrid.evaluation.depth import sparse_scores
 from hybrid.evaluation.inputs import GroundTruth, Reconstruction
 
@@ -30,9 +31,7 @@ def colmap_check(
     n = len(frames)
     K = np.asarray(rec.info["K_full"], float)
     H, W = frames.size
-    s = min(1.0, max_size / max(H, W))
-    small = frames if s >= 1.0 else frames.resized(max(8, round(W * s)), max(8, round(H * s)))
-    K_small = resize_intrinsics(K, (H, W), small.size)
+    small, K_small = colmap_frames(replace(frames, K=K), max_size)
     sx, sy = small.width / W, small.height / H
     entry: dict = {"n_frames": n, "colmap_size": [small.width, small.height], "ok": False, "registered": 0}
     t0 = time.perf_counter()
@@ -79,17 +78,14 @@ def colmap_check(
         }
     points, dropped, total = {}, 0, 0
     for i in res.registered:
-        xy, z = res.observation_depths(int(i))
-        if len(z):
-            # COLMAP keeps a few gross outliers (points triangulated far in front of the surface, with a small
-            # reprojection error): drop those more than 4x off the frame's median depth, and count them.
-            med = np.median(z)
-            keep = (z > med / 4) & (z < med * 4)
-            dropped += int((~keep).sum())
-            total += len(z)
+        seen = len(res.observations[int(i)][1])
+        xy, z, _ = res.inlier_observations(int(i))  # gross outliers dropped, and counted
+        if seen:
+            dropped += seen - len(z)
+            total += seen
             # back to the full frames' pixels (pixel centres at integers): x -> (x + 0.5) / s - 0.5
-            full = np.stack([(xy[keep, 0] + 0.5) / sx - 0.5, (xy[keep, 1] + 0.5) / sy - 0.5], 1)
-            points[int(i)] = (full, z[keep])
+            full = np.stack([(xy[:, 0] + 0.5) / sx - 0.5, (xy[:, 1] + 0.5) / sy - 0.5], 1)
+            points[int(i)] = (full, z)
     entry["depth_agreement_points"] = {
         "observations": total,
         "dropped_outliers": dropped,

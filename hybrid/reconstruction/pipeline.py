@@ -109,6 +109,8 @@ class ReconstructOptions:
     adapt_anchor: str = (
         "teacher"  # cross-teaching toward the run's teacher, or "self" (the unadapted student)
     )
+    adapt_sfm: bool = True  # adapt toward the sequence's own COLMAP poses and sparse depths
+    adapt_sfm_weights: tuple[float, float] = (1.0, 1.0)  # their loss weights: pose prior, sparse depth
 
 
 def reconstruct(opts: ReconstructOptions) -> dict:
@@ -218,6 +220,9 @@ def _adapt(
             teacher=opts.adapt_teacher,
             anchor=opts.adapt_anchor,
             overrides=ADAPT_OVERRIDES if opts.adapt_overrides is None else tuple(opts.adapt_overrides),
+            sfm=opts.adapt_sfm,
+            sfm_pose_weight=opts.adapt_sfm_weights[0],
+            sfm_depth_weight=opts.adapt_sfm_weights[1],
         ),
         device,
         checkpoint=loaded.checkpoint,

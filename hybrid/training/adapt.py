@@ -7,6 +7,12 @@ Cross-teaching needs the run's teacher: it is found beside the checkpoint (``tea
 ``out_dir``: ``student.pt`` (the adapted weights with their config, what ``--checkpoint`` takes),
 ``log.jsonl`` and ``config.toml``; no optimiser state.
 
+With ``sfm`` (the default) COLMAP first reconstructs the sequence itself (``hybrid.data.sfm_anchor``): its
+relative poses replace the two-view pose prior (the photometric term warps with them, their length fitted to
+the current depth, and the PoseNet is pulled toward them) and its sparse depths pull the depth maps by a
+scale-free term (``learning.losses.sparse_depth_loss``). These come from the video alone. When COLMAP
+reconstructs nothing the adaptation goes on without them and says so.
+
 How well it did is told without ground truth too: the dense photometric error (SSIM + L1, Monodepth2's
 per-pixel minimum over t-1 and t+1, inside the field of view) of the model's own depth and poses on every
 triplet, before and after.
@@ -16,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,16 +32,18 @@ import torch
 from torch import nn
 
 from geometry.files import write_text_atomic
+from geometry.sfm import SfmError
 from geometry.warp import warp_image
 from hybrid.config import TrainConfig, apply_overrides, to_toml
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sequence import Sequence
+from hybrid.data.sfm_anchor import sfm_anchor
 from hybrid.errors import TrainingError
 from hybrid.models import load_teacher, loss_weights
 from hybrid.training.loop import Dist, Loop, total_steps
 from hybrid.training.run import TEACHER_FILE, build_dataset
 from hybrid.training.stages import StudentStep
-from learning.losses import min_reprojection_loss
+from learning.losses import TERM_NAMES, min_reprojection_loss
 from learning.model import MultiFrameDepthModel
 
 __all__ = [
@@ -75,6 +84,10 @@ class AdaptOptions:
     # student as it was before adapting, single-frame, frozen: an anchor against drift, as in test-time
     # adaptation; it needs no teacher checkpoint).
     anchor: str = "teacher"
+    # The sequence's own COLMAP reconstruction as pose prior and sparse depth targets (None of it on failure).
+    sfm: bool = True
+    sfm_pose_weight: float = 1.0  # loss.pose_prior with the SfM poses (also warps the photometric term)
+    sfm_depth_weight: float = 1.0  # loss.sparse_depth
 
 
 ANCHORS = ("teacher", "self")
@@ -182,6 +195,36 @@ def photometric_error(model: MultiFrameDepthModel, dataset: TripletDataset, devi
     return total / max(count, 1)
 
 
+def _with_sfm_anchor(
+    cfg: TrainConfig, seq: Sequence, opts: AdaptOptions, work_dir: Path, notes: list[str]
+) -> tuple[TrainConfig, TripletDataset, dict | None]:
+    """The adaptation's config and samples with the sequence's COLMAP reconstruction attached (pose prior and
+    sparse depths), and what COLMAP found; on failure the config and samples without it, and a note."""
+    with_sfm = copy.deepcopy(cfg)
+    with_sfm.loss.pose_prior = opts.sfm_pose_weight
+    with_sfm.loss.pose_prior_in_photometric = opts.sfm_pose_weight > 0
+    with_sfm.loss.sparse_depth = opts.sfm_depth_weight
+    dataset = build_dataset([seq], with_sfm)  # cheap: frames and priors are read when first drawn
+    net = dataset.sequences[0]
+    logger.info("reconstructing the sequence with COLMAP for the adaptation's pose and depth targets")
+    t0 = time.perf_counter()
+    try:
+        anchor = sfm_anchor(seq, net.K, (net.width, net.height), work_dir)
+    except SfmError as e:
+        notes.append(f"COLMAP could not reconstruct the sequence ({e}); adapted without its poses and depths")
+        logger.warning(notes[-1])
+        return cfg, build_dataset([seq], cfg), None
+    finally:
+        shutil.rmtree(work_dir, ignore_errors=True)
+    stats = {**anchor.stats, "seconds": time.perf_counter() - t0}
+    notes.append(
+        f"COLMAP registered {stats['registered']} of {stats['frames']} frames ({stats['points']} points): "
+        "its poses are the pose prior and its sparse depths a depth target"
+    )
+    dataset.attach_sparse_anchors([anchor])
+    return with_sfm, dataset, stats
+
+
 def adapt_student(
     model: MultiFrameDepthModel,
     cfg: TrainConfig,
@@ -233,15 +276,19 @@ def adapt_student(
 
     adapted = copy.deepcopy(model).to(device)
     adapted.train()
-    dataset = build_dataset([seq], cfg)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sfm = None
+    if opts.sfm:
+        cfg, dataset, sfm = _with_sfm_anchor(cfg, seq, opts, out_dir / "_sfm", notes)
+    else:
+        dataset = build_dataset([seq], cfg)
     if cfg.loss.cross_teaching > 0 and opts.anchor == "self":
         teacher = FrozenAnchor(model, dataset.sequences[0].K).to(device)
         notes.append("cross-teaching toward the student as it was before adapting (anchor: self)")
     probe = probe_dataset(seq, cfg)
     before = photometric_error(adapted, probe, device)
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out_dir / "config.toml", to_toml(cfg))
     loop = Loop(out_dir, cfg, Dist(), device, dataset, tensorboard=False, save_state=False, progress=progress)
     loop.ckpt_dir = out_dir
@@ -278,6 +325,8 @@ def adapt_student(
         "seconds": time.perf_counter() - t0,
         "cross_teaching": cfg.loss.cross_teaching,
         "anchor": opts.anchor if cfg.loss.cross_teaching > 0 else None,
+        "sfm": sfm,
+        "loss_weights": {name: getattr(cfg.loss, name) for name in TERM_NAMES},
         "notes": notes,
         "checkpoint": str(out_dir / "student.pt"),
     }

@@ -220,6 +220,11 @@ def run_training(opts: TrainOptions) -> dict:
     if int(os.environ.get("RANK", 0)) == 0:
         prepare_run_dir(opts)  # first: a wrong --out is told at once, before the data is read
     cfg = resolve_config(opts)
+    if cfg.loss.sparse_depth > 0:
+        raise TrainingError(
+            "loss.sparse_depth pulls depth toward a sequence's own SfM points, which only per-video "
+            "adaptation computes (hybrid.reconstruct --adapt); set it to 0 for training"
+        )
     device = pick_device(opts.device, int(os.environ.get("LOCAL_RANK", 0)))
     d = init_distributed(device)
     torch.manual_seed(cfg.seed + d.rank)

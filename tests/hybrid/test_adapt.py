@@ -173,6 +173,6 @@ def test_self_anchor_needs_no_teacher_and_is_the_unadapted_student(world, tmp_pa
     opts = AdaptOptions(steps=2, anchor="self")
     res = adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "a", opts, "cpu", lone)
     assert res.summary["cross_teaching"] > 0 and res.summary["anchor"] == "self"
-    assert "anchor: self" in res.summary["notes"][0]
+    assert any("anchor: self" in note for note in res.summary["notes"])
     with pytest.raises(Exception, match="anchor must be one of"):
         adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "b", AdaptOptions(steps=1, anchor="x"), "cpu")

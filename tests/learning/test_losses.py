@@ -16,6 +16,7 @@ from learning.losses import (
     scale_band_loss,
     self_teaching_loss,
     smoothness_loss,
+    sparse_depth_loss,
     total_loss,
 )
 
@@ -236,7 +237,7 @@ def test_switched_off_terms_contribute_nothing_and_need_not_be_present():
     patch_only = LossWeights(cross_teaching=0, self_teaching=0, smoothness=0)
     assert total_loss({"patch": torch.tensor(2.0)}, patch_only)[0].item() == 2.0
     assert patch_only.enabled_terms() == ("patch",)
-    assert LossWeights(pose_prior=1, scale_band=1).enabled_terms() == TERM_NAMES
+    assert LossWeights(pose_prior=1, scale_band=1, sparse_depth=1).enabled_terms() == TERM_NAMES
     with pytest.raises(ValueError, match="nothing to train"):
         total_loss({}, LossWeights(*(0.0,) * 6))
     with pytest.raises(ValueError, match=">= 0"):
@@ -320,3 +321,69 @@ def test_min_reprojection_auto_mask_drops_pixels_the_unwarped_source_explains():
     masked = min_reprojection_loss(target, good[:, None], identity=unwarped[:, None])
     assert plain > 0.05
     assert masked < 0.2 * plain  # only the right half, where the warp is right, is left
+
+
+# ---------------------------------------------------------------- sparse SfM depth
+
+
+def _sparse_points(B=2, N=20, H=12, W=16, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.stack([torch.rand(B, N, generator=g) * (W - 1), torch.rand(B, N, generator=g) * (H - 1)], -1)
+    return xy, torch.ones(B, N, dtype=torch.bool)
+
+
+def test_sparse_depth_is_zero_for_any_scale_of_the_reference_and_matches_a_hand_value():
+    depth = _depth()
+    B, _, H, W = depth.shape
+    xy, valid = _sparse_points()
+    # the reference at integer pixels: bilinear sampling is then exact
+    xy = xy.round()
+    at = depth[torch.arange(B)[:, None], 0, xy[..., 1].long(), xy[..., 0].long()]
+    assert sparse_depth_loss(depth, xy, at / 7.0, valid).item() == pytest.approx(0.0, abs=1e-6)
+    # one image's references perturbed: the mean |log ratio - its median| by hand
+    g = torch.Generator().manual_seed(3)
+    factor = torch.exp(0.2 * torch.randn(B, xy.shape[1], generator=g))
+    ref = at * factor * 3.0
+    r = (at.log() - ref.log()).double()
+    hand = (r - r.median(dim=1, keepdim=True).values).abs().mean()
+    assert sparse_depth_loss(depth, xy, ref, valid).item() == pytest.approx(hand.item(), rel=1e-5)
+
+
+def test_sparse_depth_samples_between_pixels_and_drops_invalid_outside_and_thin_images():
+    H, W = 8, 10
+    depth = (1.0 + torch.arange(W, dtype=torch.float32)).expand(1, 1, H, W).clone()  # depth = 1 + x
+    xy = torch.tensor([[[2.5, 3.0], [4.25, 1.0], [7.0, 6.5], [0.0, 0.0], [5.5, 2.0], [20.0, 1.0]]])
+    ref = 1.0 + xy[..., 0]  # exactly the bilinear value at each point
+    valid = torch.ones(1, 6, dtype=torch.bool)
+    ref_bad = ref.clone()
+    ref_bad[0, 5] = 1e3  # outside the image: ignored
+    assert sparse_depth_loss(depth, xy, ref_bad, valid).item() == pytest.approx(0.0, abs=1e-6)
+    ref_bad[0, 0] = 1e3  # inside and valid: counted
+    assert sparse_depth_loss(depth, xy, ref_bad, valid).item() > 0.5
+    valid[0, 0] = False  # marked padding: ignored again
+    assert sparse_depth_loss(depth, xy, ref_bad, valid).item() == pytest.approx(0.0, abs=1e-6)
+    # fewer than min_points usable points: the image does not count (0 with a graph)
+    d = depth.clone().requires_grad_(True)
+    loss = sparse_depth_loss(d, xy, ref_bad, valid, min_points=6)
+    assert loss.item() == 0.0 and loss.requires_grad
+    with pytest.raises(ValueError, match="points_xy"):
+        sparse_depth_loss(depth, xy[0], ref, valid)
+
+
+def test_sparse_depth_gradient_pulls_only_the_sampled_pixels_toward_the_reference_shape():
+    depth = _depth(B=1).double().requires_grad_(True)
+    xy = torch.tensor([[[3.0, 4.0], [8.0, 2.0], [12.0, 9.0], [5.0, 10.0], [14.0, 6.0]]], dtype=torch.double)
+    at = depth.detach()[0, 0, xy[0, :, 1].long(), xy[0, :, 0].long()][None]
+    ref = at.clone()
+    ref[0, 0] *= 1.5  # the first point should be deeper
+    loss = sparse_depth_loss(depth, xy, ref, torch.ones(1, 5, dtype=torch.bool))
+    loss.backward()
+    grad = depth.grad[0, 0]
+    assert grad[4, 3] < 0  # gradient descent raises the too-shallow point
+    touched = torch.zeros_like(grad, dtype=torch.bool)
+    touched[xy[0, :, 1].long(), xy[0, :, 0].long()] = True
+    assert (grad[~touched] == 0).all()
+    torch.autograd.gradcheck(
+        lambda d: sparse_depth_loss(d, xy + 0.3, ref, torch.ones(1, 5, dtype=torch.bool)),
+        (depth.detach().clone().requires_grad_(True),),
+    )
