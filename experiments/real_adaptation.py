@@ -3,7 +3,8 @@
 On a sequence in the sinus SfM format (default: ``../shared/data/sinus-liu-seg13``), scored against its SfM
 points and poses (``hybrid.evaluate``): the teacher and the student as trained, then the student adapted
 with each variant (anchor and config keys), beside constant depth on the same points and pycolmap on the
-same frames and intrinsics. Each row: sparse Abs Rel with its 95% CI, ATE RMSE over the path length, the
+same frames and intrinsics, and pycolmap's own sparse depths interpolated into depth maps (``colmap_depth``:
+what the SfM targets alone would give). Each row: sparse Abs Rel with its 95% CI, ATE RMSE over the path length, the
 photometric error before and after, the adaptation's seconds.
 
     python -m experiments.real_adaptation STUDENT --teacher TEACHER [--steps 200] [--variants NAME ...]
@@ -16,9 +17,17 @@ import argparse
 import tempfile
 from pathlib import Path
 
+import cv2
+import numpy as np
 import torch
+from scipy.interpolate import griddata
 
 from experiments.common import add_output_argument
+from geometry.sfm import run_colmap
+from geometry.trajectory import absolute_trajectory_error, path_length
+from hybrid.data.sfm_anchor import COLMAP_MAX_SIZE, colmap_frames
+from hybrid.data.sinus import read_sinus
+from hybrid.evaluation.depth import sparse_scores
 from hybrid.evaluation.pipeline import EvaluateOptions, evaluate
 from hybrid.io import write_json
 from hybrid.reconstruction.pipeline import ReconstructOptions, reconstruct
@@ -64,6 +73,103 @@ def _row(rec_dir: Path, sequence: Path, colmap: bool) -> dict:
     return row
 
 
+def _colmap_row(sequence: Path, frames: int | None, work_dir: Path) -> dict:
+    """pycolmap alone on the same frames with the same K and settings as the adaptation's SfM targets: its
+    sparse depths, linearly interpolated over each frame (nearest beyond their hull), scored as a depth map,
+    and its trajectory. How much of an SfM-anchored figure is the two SfM reconstructions agreeing."""
+    sinus = read_sinus(sequence)
+    seq = sinus.sequence if frames is None else sinus.sequence.subset(range(min(frames, len(sinus.sequence))))
+    small, K_small = colmap_frames(seq, COLMAP_MAX_SIZE)
+    res = run_colmap(
+        list(small.iter_images()), K_small, work_dir, mask=small.mask, overlap=10, init_min_tri_angle=4.0
+    )
+    H, W = seq.size
+    sx, sy = small.width / W, small.height / H
+    yy, xx = np.mgrid[0:H:8, 0:W:8]
+    maps = {}
+    for i in res.registered.tolist():
+        xy, z, _ = res.inlier_observations(i)
+        if len(z) < 4:
+            continue
+        full = np.stack([(xy[:, 0] + 0.5) / sx - 0.5, (xy[:, 1] + 0.5) / sy - 0.5], 1)
+        lin = griddata(full, z, (xx, yy), method="linear")
+        lin = np.where(np.isfinite(lin), lin, griddata(full, z, (xx, yy), method="nearest"))
+        dense = cv2.resize(lin.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+        maps[i] = dense * (seq.mask > 0) if seq.mask is not None else dense
+    obs = sinus.observations()  # pixels of the full frames; a prefix keeps its own frames' observations
+    obs_frame, obs_xy, obs_z = obs.frame, obs.xy, obs.z
+    points = {i: (obs_xy[obs_frame == i], obs_z[obs_frame == i]) for i in maps if (obs_frame == i).any()}
+    scores = sparse_scores(lambda i: maps[i], points, with_constant=True)
+    gt = seq.world_from_camera
+    ate = absolute_trajectory_error(res.world_from_camera, gt, "sim3")
+    return {
+        "abs_rel": scores["abs_rel"],
+        "constant_abs_rel": scores["constant"]["abs_rel"],
+        "ate_rmse": ate["rmse"],
+        "ate_over_path": ate["rmse"] / path_length(gt[res.registered]),
+        "frames": scores["n_frames"],
+        "registered": len(res.registered),
+        "points": len(res.points),
+    }
+
+
+def _adapted_row(
+    name: str,
+    seed: int,
+    student: Path,
+    teacher: Path | None,
+    sequence: Path,
+    steps: int,
+    tmp: Path,
+    base: dict,
+) -> dict:
+    anchor, keys, sfm = VARIANTS[name]
+    rec = tmp / f"{name}@{seed}"
+    info = reconstruct(
+        ReconstructOptions(
+            checkpoint=student,
+            out=rec,
+            adapt=steps,
+            adapt_teacher=teacher,
+            adapt_anchor=anchor,
+            adapt_overrides=keys,
+            adapt_sfm=sfm is not None,
+            adapt_sfm_weights=sfm or (0.0, 0.0),
+            adapt_seed=seed,
+            **base,
+        )
+    )
+    a = info["adaptation"]
+    return {
+        **_row(rec, sequence, False),
+        "anchor": anchor,
+        "config": list(keys),
+        "sfm_weights": list(sfm) if sfm else None,
+        "sfm": a.get("sfm"),
+        "seed": seed,
+        "photometric_before": a["photometric_before"],
+        "photometric_after": a["photometric_after"],
+        "seconds": a["seconds"],
+        "threads": torch.get_num_threads(),
+    }
+
+
+def _mean_row(rows: list[dict]) -> dict:
+    """The mean over seeds of each figure, and the spread (min, max) of Abs Rel and ATE / path."""
+    abs_rel = [r["abs_rel"]["mean"] for r in rows]
+    ate = [r["ate_over_path"] for r in rows]
+    return {
+        "abs_rel": {"mean": float(np.mean(abs_rel)), "min": min(abs_rel), "max": max(abs_rel)},
+        "constant_abs_rel": rows[0]["constant_abs_rel"],
+        "ate_over_path": float(np.mean(ate)),
+        "ate_over_path_range": [min(ate), max(ate)],
+        "seeds": [r["seed"] for r in rows],
+        "photometric_before": float(np.mean([r["photometric_before"] for r in rows])),
+        "photometric_after": float(np.mean([r["photometric_after"] for r in rows])),
+        "seconds": float(np.mean([r["seconds"] for r in rows])),
+    }
+
+
 def run(
     student: Path,
     teacher: Path | None,
@@ -72,6 +178,7 @@ def run(
     variants: list[str],
     frames: int | None,
     colmap: bool,
+    seeds: tuple[int, ...] = (0,),
 ) -> dict:
     out: dict = {"sequence": str(sequence), "student": str(student), "teacher": str(teacher), "steps": steps}
     rows: dict[str, dict] = {}
@@ -83,33 +190,13 @@ def run(
         reconstruct(ReconstructOptions(checkpoint=student, out=Path(tmp) / "student", **base))
         rows["student"] = _row(Path(tmp) / "student", sequence, colmap)
         for name in variants:
-            anchor, keys, sfm = VARIANTS[name]
-            rec = Path(tmp) / name
-            info = reconstruct(
-                ReconstructOptions(
-                    checkpoint=student,
-                    out=rec,
-                    adapt=steps,
-                    adapt_teacher=teacher,
-                    adapt_anchor=anchor,
-                    adapt_overrides=keys,
-                    adapt_sfm=sfm is not None,
-                    adapt_sfm_weights=sfm or (0.0, 0.0),
-                    **base,
+            for seed in seeds:
+                rows[name if len(seeds) == 1 else f"{name}@{seed}"] = _adapted_row(
+                    name, seed, student, teacher, sequence, steps, Path(tmp), base
                 )
-            )
-            a = info["adaptation"]
-            rows[name] = {
-                **_row(rec, sequence, False),
-                "anchor": anchor,
-                "config": list(keys),
-                "sfm_weights": list(sfm) if sfm else None,
-                "sfm": a.get("sfm"),
-                "photometric_before": a["photometric_before"],
-                "photometric_after": a["photometric_after"],
-                "seconds": a["seconds"],
-                "threads": torch.get_num_threads(),
-            }
+            if len(seeds) > 1:
+                rows[f"{name}@mean"] = _mean_row([rows[f"{name}@{seed}"] for seed in seeds])
+        rows["colmap_depth"] = _colmap_row(sequence, frames, Path(tmp) / "colmap")
     out["rows"] = rows
     return out
 
@@ -122,6 +209,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--frames", type=int, help="the first N frames only (smoke tests)")
+    p.add_argument(
+        "--seeds", type=int, nargs="+", default=[0], help="adapt once per seed (rows NAME@SEED and NAME@mean)"
+    )
     p.add_argument("--no-colmap", dest="colmap", action="store_false")
     add_output_argument(p, "real_adaptation")
     args = p.parse_args(argv)
@@ -129,7 +219,14 @@ def main(argv: list[str] | None = None) -> dict:
     if not args.sequence.is_dir():
         raise SystemExit(f"{args.sequence}: no such folder (the sinus SfM sequence)")
     report = run(
-        args.student, args.teacher, args.sequence, args.steps, args.variants, args.frames, args.colmap
+        args.student,
+        args.teacher,
+        args.sequence,
+        args.steps,
+        args.variants,
+        args.frames,
+        args.colmap,
+        tuple(args.seeds),
     )
     write_json(args.out, report)
     print(f"{'row':28s} {'Abs Rel':>8s} {'constant':>8s} {'ATE/path':>9s} {'photometric':>16s} {'s':>5s}")

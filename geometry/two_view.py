@@ -26,6 +26,9 @@ import torch.nn.functional as F
 __all__ = [
     "TwoViewPose",
     "relative_pose",
+    "DepthPose",
+    "depth_relative_pose",
+    "flow_correspondences",
     "prior_tensors",
     "fit_translation_length",
     "with_fitted_length",
@@ -61,6 +64,106 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
 
 
+def _gradient(image: np.ndarray) -> np.ndarray:
+    """Intensity gradient magnitude ``H,W`` in grey levels (of 255) per pixel (Sobel 3x3 over its weight 8)."""
+    gray = _gray(image).astype(np.float32)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    return np.hypot(gx, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)) / 8
+
+
+def flow_correspondences(
+    image_a: np.ndarray,
+    image_b: np.ndarray,
+    mask: np.ndarray | None = None,
+    grid_step: int = 3,
+    border: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """DIS optical flow from a to b sampled every ``grid_step`` pixels (``border`` pixels in from the edges,
+    inside ``mask`` when given): pixel positions ``N,2`` (x, y) in a and where they land in b, float64."""
+    gray_a, gray_b = _gray(image_a), _gray(image_b)
+    H, W = gray_a.shape
+    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(gray_a, gray_b, None)
+    ys, xs = np.mgrid[border : H - border : grid_step, border : W - border : grid_step]
+    ys, xs = ys.ravel(), xs.ravel()
+    if mask is not None:
+        keep = np.asarray(mask, dtype=bool)[ys, xs]
+        ys, xs = ys[keep], xs[keep]
+    p_a = np.stack([xs, ys], 1).astype(np.float64)
+    return p_a, p_a + flow[ys, xs].astype(np.float64)
+
+
+@dataclass(frozen=True)
+class DepthPose:
+    """Result of :func:`depth_relative_pose`: ``b_from_a`` ``4,4`` (identity when not ok), ``ok``, the PnP
+    inliers, and ``scale_b``: the factor that brings frame b's depth map to frame a's scale (the median over
+    the inliers of their depth in b by the pose over b's depth map there; 1.0 without ``depth_b``)."""
+
+    b_from_a: np.ndarray
+    ok: bool
+    inliers: int
+    scale_b: float = 1.0
+
+
+def depth_relative_pose(
+    image_a: np.ndarray,
+    image_b: np.ndarray,
+    depth_a: np.ndarray,
+    K: np.ndarray,
+    mask: np.ndarray | None = None,
+    depth_b: np.ndarray | None = None,
+    grid_step: int = 3,
+    threshold_px: float = 0.5,
+    min_inliers: int = 50,
+    min_gradient: float = 0.5,
+) -> DepthPose:
+    """Relative pose ``b_from_a`` of two frames from frame a's depth map: PnP on DIS flow.
+
+    Each flow correspondence's pixel in a is back-projected with ``depth_a`` ``H,W`` (0 = unknown) and K; RANSAC
+    PnP (EPnP, ``threshold_px``) and a Levenberg-Marquardt refinement on its inliers give the pose, whose
+    translation is in the depth's unit: scaling the depth scales it. Not ok (identity) with fewer than
+    ``min_inliers`` inliers or when PnP fails. With ``depth_b`` the result also says how b's depth map's
+    scale compares with a's (``DepthPose.scale_b``), so a chain of steps can keep one scale. Pixels of a
+    whose intensity gradient, or whose match's in b, is below ``min_gradient`` grey levels (of 255) per pixel
+    are left out: the flow
+    there is filled in, not measured, and a featureless pair would otherwise read as no motion.
+    """
+    if depth_a.shape != image_a.shape[:2]:
+        raise ValueError(f"depth_a is {depth_a.shape}, the frames {image_a.shape[:2]}")
+    K = np.asarray(K, np.float64)
+    p_a, p_b = flow_correspondences(image_a, image_b, mask, grid_step)
+    xs, ys = p_a[:, 0].astype(int), p_a[:, 1].astype(int)
+    h, w = depth_a.shape
+    xb = np.clip(np.round(p_b[:, 0]).astype(int), 0, w - 1)
+    yb = np.clip(np.round(p_b[:, 1]).astype(int), 0, h - 1)
+    textured = (_gradient(image_a)[ys, xs] >= min_gradient) & (_gradient(image_b)[yb, xb] >= min_gradient)
+    d = depth_a[ys, xs].astype(np.float64)
+    keep = np.isfinite(d) & (d > 0) & textured
+    if keep.sum() < min_inliers:
+        return DepthPose(np.eye(4), False, 0)
+    X = d[keep, None] * (np.c_[p_a[keep], np.ones(int(keep.sum()))] @ np.linalg.inv(K).T)
+    p_b = p_b[keep]
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        X, p_b, K, None, reprojectionError=threshold_px, iterationsCount=200, flags=cv2.SOLVEPNP_EPNP
+    )
+    if not ok or inliers is None or len(inliers) < min_inliers:
+        return DepthPose(np.eye(4), False, 0 if inliers is None else len(inliers))
+    idx = inliers[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(X[idx], p_b[idx], K, None, rvec, tvec)
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(rvec)[0]
+    out[:3, 3] = tvec.ravel()
+    scale_b = 1.0
+    if depth_b is not None:
+        z_b = (X[idx] @ out[:3, :3].T + out[:3, 3])[:, 2]
+        h, w = depth_b.shape
+        u = np.clip(np.round(p_b[idx]).astype(int), 0, [w - 1, h - 1])
+        at_b = depth_b[u[:, 1], u[:, 0]].astype(np.float64)
+        good = (at_b > 0) & (z_b > 0)
+        if good.sum() >= min_inliers:
+            scale_b = float(np.median(z_b[good] / at_b[good]))
+    return DepthPose(out, True, len(idx), scale_b)
+
+
 def relative_pose(
     image_a: np.ndarray,
     image_b: np.ndarray,
@@ -86,22 +189,11 @@ def relative_pose(
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K must be 3,3, got {K.shape}")
-    gray_a, gray_b = _gray(image_a), _gray(image_b)
-    H, W = gray_a.shape
-    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(gray_a, gray_b, None)
-    border = 4
-    ys, xs = np.mgrid[border : H - border : grid_step, border : W - border : grid_step]
-    ys, xs = ys.ravel(), xs.ravel()
-    if mask is not None:
-        keep = np.asarray(mask, dtype=bool)[ys, xs]
-        ys, xs = ys[keep], xs[keep]
+    p_a, p_b = flow_correspondences(image_a, image_b, mask, grid_step)
     identity = np.eye(4)
-    if len(xs) < 16:
+    if len(p_a) < 16:
         return TwoViewPose(identity, False, 0.0, 0.0)
-    p_a = np.stack([xs, ys], 1).astype(np.float64)
-    f = flow[ys, xs].astype(np.float64)
-    p_b = p_a + f
-    median_flow = float(np.median(np.linalg.norm(f, axis=1)))
+    median_flow = float(np.median(np.linalg.norm(p_b - p_a, axis=1)))
     if median_flow < min_flow:
         return TwoViewPose(identity, False, median_flow, 0.0)
     E, inliers = cv2.findEssentialMat(p_a, p_b, K, cv2.RANSAC, 0.999, ransac_threshold)

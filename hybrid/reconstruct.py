@@ -2,6 +2,7 @@
 
     python -m hybrid.reconstruct SEQUENCE [--checkpoint CKPT] [--views V] [--lookup K|parallax] [--frames N] [--out DIR]
         [--refine | --no-refine] [--size WxH] [--estimate-intrinsics] [--adapt [STEPS]] [--adapt-teacher CKPT]
+        [--no-adapt-sfm] [--adapt-sfm-weights POSE DEPTH] [--adapt-seed N] [--poses network|depth]
         [--device {cpu,cuda,mps}] [--overwrite]
 
 What it writes and how: ``hybrid.reconstruction.pipeline``.
@@ -14,6 +15,7 @@ import sys
 from pathlib import Path
 
 from hybrid.cli import lookup_argument, run_command, setup_logging, size_argument
+from hybrid.reconstruction.odometry import POSE_SOURCES
 from hybrid.reconstruction.pipeline import (
     DEFAULT_ADAPT_STEPS,
     DEFAULT_LOOKUP,
@@ -150,6 +152,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("POSE", "DEPTH"),
         help="loss weights of the COLMAP pose prior and of its sparse depths (default: 1 1)",
     )
+    p.add_argument(
+        "--poses",
+        choices=POSE_SOURCES,
+        default="network",
+        help="the trajectory from the PoseNet (default) or from the depth maps: each step by PnP on optical "
+        "flow, frame t's depth giving the 3-D points (hybrid.reconstruction.odometry)",
+    )
+    p.add_argument(
+        "--adapt-seed",
+        type=int,
+        default=0,
+        help="the adaptation's sample order and augmentations (default 0)",
+    )
     p.add_argument("--device", choices=["cpu", "cuda", "mps"], help="default: cuda, then mps, then cpu")
     p.add_argument(
         "--overwrite",
@@ -179,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         adapt_anchor=args.adapt_anchor,
         adapt_sfm=args.adapt_sfm,
         adapt_sfm_weights=tuple(args.adapt_sfm_weights),
+        adapt_seed=args.adapt_seed,
+        poses=args.poses,
         device=args.device,
         overwrite=args.overwrite,
         progress=not args.quiet,

@@ -49,6 +49,7 @@ from hybrid.models import UNTRAINED_WARNING, LoadedModel, load_model, pick_devic
 from hybrid.outputs import check_output, finish_output, temporary_output
 from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
 from hybrid.reconstruction.intrinsics import estimate_intrinsics
+from hybrid.reconstruction.odometry import POSE_SOURCES, depth_odometry
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
 from hybrid.report import cloud_figure, colorize_depth, image_grid, trajectory_figure
@@ -111,6 +112,8 @@ class ReconstructOptions:
     )
     adapt_sfm: bool = True  # adapt toward the sequence's own COLMAP poses and sparse depths
     adapt_sfm_weights: tuple[float, float] = (1.0, 1.0)  # their loss weights: pose prior, sparse depth
+    adapt_seed: int = 0  # the adaptation's sample order and augmentations
+    poses: str = "network"  # the trajectory from the PoseNet, or "depth": PnP on the depth maps (odometry)
 
 
 def reconstruct(opts: ReconstructOptions) -> dict:
@@ -136,6 +139,13 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         raise ReconstructionError(_missing_intrinsics_message(seq, path))
     if opts.adapt is not None:
         check_adaptable(opts.adapt, len(seq), path)  # before any work
+    if opts.poses not in POSE_SOURCES:
+        raise ReconstructionError(f"--poses must be one of {', '.join(POSE_SOURCES)}, got {opts.poses!r}")
+    if opts.poses == "depth" and opts.refine:
+        raise ReconstructionError(
+            "--poses depth takes each step from the depth maps; --refine refines the network's own pose edges: "
+            "use one of them"
+        )
 
     device = pick_device(opts.device)
     loaded = load_model(opts.checkpoint, device, opts.default_weights)
@@ -220,6 +230,7 @@ def _adapt(
             teacher=opts.adapt_teacher,
             anchor=opts.adapt_anchor,
             overrides=ADAPT_OVERRIDES if opts.adapt_overrides is None else tuple(opts.adapt_overrides),
+            seed=opts.adapt_seed,
             sfm=opts.adapt_sfm,
             sfm_pose_weight=opts.adapt_sfm_weights[0],
             sfm_depth_weight=opts.adapt_sfm_weights[1],
@@ -314,6 +325,21 @@ def _run_and_write(
     unrefined = np.stack(inference.poses)
     times = dict(inference.times)
 
+    pose_source: dict = {"source": "network"}
+    if opts.poses == "depth":
+        t0 = time.perf_counter()
+        unrefined, pose_source = depth_odometry(
+            seq, lambda i: np.load(tmp / "depth" / f"{i:06d}.npy"), plan.K_full, plan.mask, unrefined
+        )
+        times["depth_odometry"] = time.perf_counter() - t0
+        if pose_source["network_steps"]:
+            warnings.append(
+                f"--poses depth: PnP failed on {len(pose_source['network_steps'])} of {pose_source['steps']} "
+                "steps, which keep the network's pose (frames: "
+                + ", ".join(f"{i}->{i + 1}" for i in pose_source["network_steps"][:10])
+                + (" ..." if len(pose_source["network_steps"]) > 10 else "")
+                + ")"
+            )
     t0 = time.perf_counter()
     poses = refine_trajectory(inference.edges, unrefined) if opts.refine else unrefined
     times["pose_graph"] = time.perf_counter() - t0
@@ -383,6 +409,7 @@ def _run_and_write(
         "lookup": lookup,
         "lookup_frames": _lookup_summary(inference),
         "refine": bool(opts.refine),
+        "poses": pose_source,
         "skip_deltas": list(SKIP_DELTAS) if opts.refine else [],
         "input_size": [W, H],
         "network_size": [plan.net_hw[1], plan.net_hw[0]],

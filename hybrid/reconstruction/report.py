@@ -86,6 +86,7 @@ def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
                 f"({100 * a['photometric_change']:+.1f}%)",
             ),
             ("cross-teaching weight", a["cross_teaching"]),
+            ("the video's own COLMAP reconstruction as targets", _sfm_row(a)),
         ] + [("note", n) for n in a.get("notes", [])]
         rep.table(["adaptation (self-supervised, no ground truth)", "value"], rows)
         if (recon_dir / "adapt" / "before_after.png").is_file():
@@ -131,3 +132,15 @@ def preview_image(images: list[np.ndarray], depths: list[np.ndarray], tile_width
     top = [cv2.resize(im, (tw, th), interpolation=cv2.INTER_AREA) for im in images]
     bottom = [cv2.resize(d, (tw, th), interpolation=cv2.INTER_NEAREST) for d in depths]
     return image_grid(top + bottom, cols=len(images))
+
+
+def _sfm_row(a: dict) -> str:
+    sfm = a.get("sfm")
+    if not sfm:
+        return "none"
+    w = a.get("loss_weights", {})
+    return (
+        f"{sfm['registered']} of {sfm['frames']} frames registered, {sfm['points']} points, "
+        f"{sfm['median_points_per_frame']:.0f} per frame (weights: pose prior {w.get('pose_prior', 0):g}, "
+        f"sparse depth {w.get('sparse_depth', 0):g})"
+    )

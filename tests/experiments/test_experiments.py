@@ -295,10 +295,23 @@ def test_real_adaptation(checkpoints, tmp_path, sinus_dir):
     student, teacher = checkpoints
     out = tmp_path / "r.json"
     args = [str(student), "--teacher", str(teacher), "--sequence", str(sinus_dir), "--frames", "6"]
-    args += ["--steps", "1", "--variants", "self_anchor", "--no-colmap", "--out", str(out), "--threads", "1"]
+    args += [
+        "--steps",
+        "1",
+        "--variants",
+        "self_anchor",
+        "sfm",
+        "--no-colmap",
+        "--out",
+        str(out),
+        "--threads",
+        "1",
+    ]
     report = real_adaptation.main(args)
     rows = report["rows"]
-    assert set(rows) == {"teacher", "student", "self_anchor"} and _written(out)["rows"].keys() == rows.keys()
+    assert set(rows) == {"teacher", "student", "self_anchor", "sfm", "colmap_depth"}
+    assert _written(out)["rows"].keys() == rows.keys()
+    assert rows["sfm"]["sfm_weights"] == [1.0, 1.0] and rows["self_anchor"]["sfm_weights"] is None
     for r in rows.values():
         assert (
             0 < r["abs_rel"]["mean"] < 1 and 0 < r["constant_abs_rel"]["mean"] < 1 and r["ate_over_path"] >= 0

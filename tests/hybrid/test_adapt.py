@@ -130,6 +130,7 @@ def test_reconstruct_adapt_writes_the_adapted_checkpoint_and_the_figures(world, 
     assert info["model"]["source"] == "adapted"
     html = (out / "report.html").read_text()
     assert "Adaptation" in html and f"{a['photometric_before']:.4f}" in html
+    assert "own COLMAP reconstruction as targets" in html and a["sfm"]["frames"] == 8
     picture = cv2.imread(str(out / "adapt" / "before_after.png"))
     assert picture is not None and picture.shape[0] > 3 * 64 and "depth before adaptation" in html
 
@@ -176,3 +177,43 @@ def test_self_anchor_needs_no_teacher_and_is_the_unadapted_student(world, tmp_pa
     assert any("anchor: self" in note for note in res.summary["notes"])
     with pytest.raises(Exception, match="anchor must be one of"):
         adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "b", AdaptOptions(steps=1, anchor="x"), "cpu")
+
+
+def test_adaptation_uses_the_videos_own_colmap_reconstruction_and_says_so(world, tmp_path):
+    _, seq_dir, student = world
+    loaded = load_model(student)
+    seq = read_sequence(seq_dir)
+    res = adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "a", AdaptOptions(steps=2), "cpu", student)
+    s = res.summary
+    assert s["sfm"] is not None and s["sfm"]["registered"] >= 2 and s["sfm"]["frames"] == 8
+    assert s["loss_weights"]["sparse_depth"] == 1.0 and s["loss_weights"]["pose_prior"] == 1.0
+    assert any(n.startswith("COLMAP registered") for n in s["notes"])
+    toml = (tmp_path / "a" / "config.toml").read_text()
+    assert "sparse_depth = 1.0" in toml and "pose_prior_in_photometric = true" in toml
+    assert not (tmp_path / "a" / "_sfm").exists()  # COLMAP's work folder is not left behind
+    logged = [json.loads(ln) for ln in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert any("sparse_depth" in row for row in logged)
+    # switched off: the paper's losses only, the two-view prior off as before
+    off = adapt_student(
+        loaded.model, loaded.cfg, seq, tmp_path / "b", AdaptOptions(steps=2, sfm=False), "cpu", student
+    )
+    assert off.summary["sfm"] is None and off.summary["loss_weights"]["sparse_depth"] == 0
+    assert off.summary["loss_weights"]["pose_prior"] == 0
+
+
+def test_adaptation_goes_on_without_colmap_when_it_reconstructs_nothing(world, tmp_path, caplog):
+    from hybrid.data.sequence import Sequence
+
+    _, seq_dir, student = world
+    loaded = load_model(student)
+    textured = read_sequence(seq_dir)
+    # featureless frames: SIFT finds nothing, COLMAP fails
+    flat = Sequence(images=np.full((6, 96, 128, 3), 120, np.uint8), K=textured.K, name="flat")
+    res = adapt_student(loaded.model, loaded.cfg, flat, tmp_path / "a", AdaptOptions(steps=2), "cpu", student)
+    s = res.summary
+    assert (
+        s["sfm"] is None and s["loss_weights"]["sparse_depth"] == 0 and s["loss_weights"]["pose_prior"] == 0
+    )
+    assert any("COLMAP could not reconstruct the sequence" in n for n in s["notes"])
+    assert "COLMAP could not reconstruct" in caplog.text
+    assert res.checkpoint.is_file() and not (tmp_path / "a" / "_sfm").exists()

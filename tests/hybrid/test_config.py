@@ -47,6 +47,7 @@ PAPER = {
         "scale_band_mm": [20.0, 80.0],
         "pose_prior": 0.0,  # not the paper's: off
         "pose_prior_in_photometric": False,
+        "sparse_depth": 0.0,  # not the paper's: per-video adaptation only
         "consistency_mask": False,  # the paper's dense cross-teaching
     },
     "data": {

@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch import nn
 
-from geometry.camera import read_tum
+from geometry.camera import read_tum, resize_intrinsics
 from geometry.pointcloud import fuse_depth_maps, read_ply
 from geometry.sfm import read_colmap_model
 from geometry.trajectory import absolute_trajectory_error
@@ -279,6 +279,8 @@ def _bad_case(root: Path, seq_dir: Path, ckpt: Path, case: str) -> tuple[list[st
         return [str(bare), "--checkpoint", str(ckpt)], "--estimate-intrinsics"
     if case == "too few frames":
         return [str(seq_dir), "--checkpoint", str(ckpt), "--views", "11"], "needs at least 11"
+    if case == "depth poses with --refine":
+        return [str(seq_dir), "--checkpoint", str(ckpt), "--poses", "depth", "--refine"], "use one of them"
     raise AssertionError(case)
 
 
@@ -290,6 +292,7 @@ def _bad_case(root: Path, seq_dir: Path, ckpt: Path, case: str) -> tuple[list[st
         "other architecture",
         "no intrinsics",
         "too few frames",
+        "depth poses with --refine",
     ],
 )
 def test_bad_input_exits_2_with_one_message_and_no_output(data, tmp_path, capsys, case):
@@ -415,3 +418,39 @@ def test_an_unknown_lookup_is_a_usage_error(data, tmp_path, capsys):
         e.value.code == 2 and "--lookup: lookup must be 'parallax' or a frame step" in capsys.readouterr().err
     )
     assert not (tmp_path / "r").exists()
+
+
+def test_poses_from_the_depth_maps_chain_pnp_steps_and_say_where_the_network_filled_in(data, tmp_path):
+    from geometry.two_view import depth_relative_pose
+
+    _, seq_dir, ckpt = data
+    out = tmp_path / "rec"
+    assert (
+        rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--poses", "depth", "--out", str(out), "--quiet"])
+        == 0
+    )
+    info = json.loads((out / INFO_NAME).read_text())
+    src = info["poses"]
+    assert src["source"] == "depth" and src["steps"] == info["num_frames"] - 1
+    assert len(src["depth_scales"]) == info["num_frames"] and src["depth_scales"][0] == 1.0
+    _, poses = read_tum(out / "poses.txt")
+    assert np.isfinite(poses).all()
+    # a step where PnP worked is the PnP pose of the written depth maps (the first: scale 1)
+    assert 0 not in src["network_steps"]  # textured rendered frames
+    seq = read_sequence(seq_dir)
+    w = src["width"]
+    h = max(8, round(seq.size[0] * w / seq.size[1]))
+    K = resize_intrinsics(np.asarray(info["K_full"]), seq.size, (h, w))
+    small = [cv2.resize(seq.image(i), (w, h), interpolation=cv2.INTER_AREA) for i in (0, 1)]
+    depth = cv2.resize(np.load(out / "depth" / "000000.npy"), (w, h), interpolation=cv2.INTER_NEAREST)
+    mask = None
+    if seq.mask is not None:
+        mask = (
+            cv2.erode(
+                cv2.resize(seq.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST),
+                np.ones((9, 9), np.uint8),
+            )
+            > 0
+        )
+    step = depth_relative_pose(small[0], small[1], depth, K, mask)
+    assert np.allclose(np.linalg.inv(poses[1]) @ poses[0], step.b_from_a, atol=1e-5)

@@ -1,0 +1,79 @@
+"""Camera poses from the network's depth maps instead of its PoseNet (``hybrid.reconstruct --poses depth``).
+
+Each step t -> t+1 is ``geometry.two_view.depth_relative_pose``: PnP on DIS flow, frame t's depth map giving
+the 3-D points, at a working size of ``ODOMETRY_WIDTH`` pixels across (the full frames resized, the
+field-of-view mask eroded so the flow at its rim is left out). The steps chain into a trajectory in frame 0's depth
+unit: each next depth map is brought to the chain's scale by the median ratio at the step's inliers. Where PnP fails (too few inliers: a pause, a blur, a featureless frame) the PoseNet's step is kept
+and counted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from geometry.camera import resize_intrinsics
+from geometry.two_view import depth_relative_pose
+from hybrid.data.sequence import Sequence
+
+__all__ = ["ODOMETRY_WIDTH", "POSE_SOURCES", "depth_odometry"]
+
+ODOMETRY_WIDTH = 640
+POSE_SOURCES = ("network", "depth")
+
+
+def depth_odometry(
+    seq: Sequence,
+    depth_of: Callable[[int], np.ndarray],
+    K_full: np.ndarray,
+    mask: np.ndarray | None,
+    network_world_from_camera: np.ndarray,
+    width: int = ODOMETRY_WIDTH,
+) -> tuple[np.ndarray, dict]:
+    """World-from-camera ``N,4,4`` poses of ``seq`` (full frames, intrinsics ``K_full``, field of view ``mask``
+    or None) chained from PnP steps on the depth maps ``depth_of(i)`` (``H,W`` of the full frames, 0 = none);
+    ``network_world_from_camera`` ``N,4,4`` supplies the steps where PnP fails. Returns (poses, stats)."""
+    n = len(seq)
+    H, W = seq.size
+    w = min(width, W)
+    h = max(8, round(H * w / W))
+    K = resize_intrinsics(np.asarray(K_full, float), (H, W), (h, w))
+    small_mask = None
+    if mask is not None:
+        small_mask = cv2.resize(np.asarray(mask, np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+        small_mask = cv2.erode(small_mask, np.ones((9, 9), np.uint8)) > 0
+
+    def frame(i: int) -> np.ndarray:
+        return cv2.resize(seq.image(i), (w, h), interpolation=cv2.INTER_AREA)
+
+    def depth(i: int) -> np.ndarray:
+        return cv2.resize(np.asarray(depth_of(i), np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+
+    poses = [np.asarray(network_world_from_camera[0], float)]
+    fallbacks, inliers, scales = [], [], [1.0]
+    image_a, depth_a = frame(0), depth(0)
+    for i in range(n - 1):
+        image_b, depth_b = frame(i + 1), depth(i + 1)
+        # frame a's depth at the chain's scale, so each step's translation is in one unit (a depth network's
+        # scale wanders from frame to frame)
+        step = depth_relative_pose(image_a, image_b, depth_a * scales[-1], K, small_mask, depth_b=depth_b)
+        b_from_a = step.b_from_a
+        if not step.ok:  # the network's own step, at the chain's scale
+            b_from_a = np.linalg.inv(network_world_from_camera[i + 1]) @ network_world_from_camera[i]
+            b_from_a[:3, 3] *= scales[-1]
+            fallbacks.append(i)
+        scales.append(step.scale_b if step.ok else scales[-1])
+        inliers.append(step.inliers)
+        poses.append(poses[-1] @ np.linalg.inv(b_from_a))
+        image_a, depth_a = image_b, depth_b
+    stats = {
+        "source": "depth",
+        "width": w,
+        "steps": n - 1,
+        "network_steps": fallbacks,
+        "median_inliers": float(np.median(inliers)) if inliers else 0.0,
+        "depth_scales": [float(x) for x in scales],  # each depth map's factor to the chain's unit
+    }
+    return np.stack(poses), stats
