@@ -1,5 +1,6 @@
-"""Does the gtsam pose-graph refinement lower the trajectory error? ATE RMSE (Sim(3)-aligned) and RPE of the
-chained PoseNet poses against the refined ones, on held-out rendered sequences with ground truth and on the
+"""Does the gtsam pose-graph refinement, or the odometry from the depth maps, lower the trajectory error? ATE
+RMSE (Sim(3)-aligned) and RPE of the chained PoseNet poses against the refined ones and against
+``--poses depth`` (PnP on the depth maps, ``hybrid.reconstruction.odometry``), on held-out rendered sequences with ground truth and on the
 real sinus sequence against its SfM poses, with one student checkpoint. The default of
 ``hybrid.reconstruct --refine`` is chosen from this (``hybrid.reconstruction.pipeline.REFINE_DEFAULT``).
 
@@ -17,25 +18,29 @@ import torch
 
 from experiments.common import add_output_argument, held_out_sequences
 from geometry.synthetic import held_out_scene
-from geometry.trajectory import absolute_trajectory_error, relative_pose_error
+from geometry.trajectory import absolute_trajectory_error, path_length, relative_pose_error
 from hybrid.data.readers import read_sequence
 from hybrid.data.sequence import Sequence
 from hybrid.io import write_json
 from hybrid.models import load_student
 from hybrid.reconstruction.frames import plan_frames
+from hybrid.reconstruction.odometry import depth_odometry
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
 
 SINUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "sinus-liu-seg13"
 
 
-def trajectories(model, seq: Sequence, size: tuple[int, int], lookups: int) -> tuple[np.ndarray, np.ndarray]:
-    """(chained, refined) world_from_camera ``N,4,4`` of ``seq`` as ``hybrid.reconstruct`` computes them."""
+def trajectories(model, seq: Sequence, size: tuple[int, int], lookups: int) -> dict[str, np.ndarray]:
+    """world_from_camera ``N,4,4`` of ``seq`` as ``hybrid.reconstruct`` computes them: ``chained`` (the
+    default), ``refined`` (``--refine``) and ``depth`` (``--poses depth``)."""
     plan = plan_frames(seq, *size)
-    inference = None
+    inference, depths = None, []
     for _, res in run_inference(model, plan, lookups, "cpu", SKIP_DELTAS, progress=False):
         inference = res["inference"]
+        depths.append(res["depth_full"])
     chained = np.stack(inference.poses)
-    return chained, refine_trajectory(inference.edges, chained)
+    depth, _ = depth_odometry(seq, lambda i: depths[i], plan.K_full, plan.mask, chained)
+    return {"chained": chained, "refined": refine_trajectory(inference.edges, chained), "depth": depth}
 
 
 def errors(T: np.ndarray, gt: np.ndarray) -> dict:
@@ -71,20 +76,22 @@ def main(argv: list[str] | None = None) -> dict:
         cases.append(("real sinus (SfM poses)", read_sequence(args.sinus)))
     for name, seq in cases:
         with torch.no_grad():
-            chained, refined = trajectories(loaded.model, seq, size, args.views - 1)
-        row = {
-            "sequence": name,
-            "frames": len(seq),
-            "chained": errors(chained, seq.world_from_camera),
-            "refined": errors(refined, seq.world_from_camera),
-        }
+            found = trajectories(loaded.model, seq, size, args.views - 1)
+        row = {"sequence": name, "frames": len(seq)}
+        row.update({kind: errors(T, seq.world_from_camera) for kind, T in found.items()})
+        length = path_length(seq.world_from_camera)
+        for kind in found:
+            row[kind]["ate_over_path"] = row[kind]["ate_rmse"] / length
         row["ate_ratio_refined_over_chained"] = row["refined"]["ate_rmse"] / row["chained"]["ate_rmse"]
+        row["ate_ratio_depth_over_chained"] = row["depth"]["ate_rmse"] / row["chained"]["ate_rmse"]
         rows.append(row)
         print(
             f"{name:28s} ATE RMSE chained {row['chained']['ate_rmse']:.4g}  refined {row['refined']['ate_rmse']:.4g}"
-            f"  (x{row['ate_ratio_refined_over_chained']:.2f})"
+            f"  (x{row['ate_ratio_refined_over_chained']:.2f})  depth {row['depth']['ate_rmse']:.4g}"
+            f"  (x{row['ate_ratio_depth_over_chained']:.2f})"
         )
     ratios = [r["ate_ratio_refined_over_chained"] for r in rows]
+    depth_ratios = [r["ate_ratio_depth_over_chained"] for r in rows]
     report = {
         "checkpoint": str(args.checkpoint),
         "views": args.views,
@@ -92,9 +99,15 @@ def main(argv: list[str] | None = None) -> dict:
         "rows": rows,
         "refinement_lowers_ate_in": f"{sum(r < 1 for r in ratios)} of {len(ratios)}",
         "median_ratio": float(np.median(ratios)),
+        "depth_odometry_lowers_ate_in": f"{sum(r < 1 for r in depth_ratios)} of {len(depth_ratios)}",
+        "median_ratio_depth_over_chained": float(np.median(depth_ratios)),
     }
     print(
         f"refinement lowers the ATE in {report['refinement_lowers_ate_in']} (median ratio {report['median_ratio']:.2f})"
+    )
+    print(
+        f"depth odometry lowers the ATE in {report['depth_odometry_lowers_ate_in']} (median ratio "
+        f"{report['median_ratio_depth_over_chained']:.2f})"
     )
     write_json(args.out, report)
     print(f"wrote {args.out}")

@@ -28,8 +28,10 @@ from geometry.trajectory import absolute_trajectory_error, path_length
 from hybrid.data.sfm_anchor import COLMAP_MAX_SIZE, colmap_frames
 from hybrid.data.sinus import read_sinus
 from hybrid.evaluation.depth import sparse_scores
+from hybrid.evaluation.inputs import read_reconstruction
 from hybrid.evaluation.pipeline import EvaluateOptions, evaluate
 from hybrid.io import write_json
+from hybrid.reconstruction.odometry import depth_odometry
 from hybrid.reconstruction.pipeline import ReconstructOptions, reconstruct
 from hybrid.training.adapt import ADAPT_OVERRIDES
 
@@ -67,10 +69,22 @@ def _row(rec_dir: Path, sequence: Path, colmap: bool) -> dict:
         "ate_over_path": pose["relative"],
         "frames": m["sfm_depth"]["n_frames"],
     }
+    row["ate_over_path_depth_poses"] = _depth_pose_ate(rec_dir, sequence)
     if colmap and m["colmap"].get("ok") and "vs_gt" in m["colmap"]:
         g = m["colmap"]["vs_gt"]
         row["colmap"] = {"ate_rmse": g["rmse"], "ate_over_path": g["relative"], "frames": g["n_frames"]}
     return row
+
+
+def _depth_pose_ate(rec_dir: Path, sequence: Path) -> float:
+    """ATE / path of the trajectory ``hybrid.reconstruct --poses depth`` would give from this reconstruction's
+    depth maps (PnP odometry, the PoseNet's steps where it fails), against the SfM poses."""
+    rec = read_reconstruction(rec_dir)
+    seq = read_sinus(sequence).sequence
+    seq = seq.subset(range(len(rec.poses)))
+    poses, _ = depth_odometry(seq, rec.depth, np.asarray(rec.info["K_full"]), seq.mask, rec.poses)
+    gt = seq.world_from_camera
+    return absolute_trajectory_error(poses, gt, "sim3")["rmse"] / path_length(gt)
 
 
 def _colmap_row(sequence: Path, frames: int | None, work_dir: Path) -> dict:
@@ -163,6 +177,11 @@ def _mean_row(rows: list[dict]) -> dict:
         "constant_abs_rel": rows[0]["constant_abs_rel"],
         "ate_over_path": float(np.mean(ate)),
         "ate_over_path_range": [min(ate), max(ate)],
+        "ate_over_path_depth_poses": float(np.mean([r["ate_over_path_depth_poses"] for r in rows])),
+        "ate_over_path_depth_poses_range": [
+            min(r["ate_over_path_depth_poses"] for r in rows),
+            max(r["ate_over_path_depth_poses"] for r in rows),
+        ],
         "seeds": [r["seed"] for r in rows],
         "photometric_before": float(np.mean([r["photometric_before"] for r in rows])),
         "photometric_after": float(np.mean([r["photometric_after"] for r in rows])),
@@ -183,7 +202,8 @@ def run(
     out: dict = {"sequence": str(sequence), "student": str(student), "teacher": str(teacher), "steps": steps}
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="real-adapt-") as tmp:
-        base = dict(sequence=sequence, max_frames=frames, progress=False)
+        # the PoseNet's trajectory; the depth-map odometry's is computed from the same reconstruction
+        base = dict(sequence=sequence, max_frames=frames, progress=False, poses="network")
         if teacher is not None:
             reconstruct(ReconstructOptions(checkpoint=teacher, out=Path(tmp) / "teacher", **base))
             rows["teacher"] = _row(Path(tmp) / "teacher", sequence, False)
@@ -229,13 +249,18 @@ def main(argv: list[str] | None = None) -> dict:
         tuple(args.seeds),
     )
     write_json(args.out, report)
-    print(f"{'row':28s} {'Abs Rel':>8s} {'constant':>8s} {'ATE/path':>9s} {'photometric':>16s} {'s':>5s}")
+    print(
+        f"{'row':28s} {'Abs Rel':>8s} {'constant':>8s} {'ATE/path':>9s} {'(depth poses)':>13s} "
+        f"{'photometric':>16s} {'s':>5s}"
+    )
     for name, r in report["rows"].items():
         ph = f"{r['photometric_before']:.4f}->{r['photometric_after']:.4f}" if "seconds" in r else ""
         sec = f"{r['seconds']:.0f}" if "seconds" in r else ""
+        depth_poses = r.get("ate_over_path_depth_poses")
+        dp = f"{100 * depth_poses:.2f}%" if depth_poses is not None else ""
         print(
             f"{name:28s} {r['abs_rel']['mean']:8.3f} {r['constant_abs_rel']['mean']:8.3f} "
-            f"{100 * r['ate_over_path']:8.2f}% {ph:>16s} {sec:>5s}"
+            f"{100 * r['ate_over_path']:8.2f}% {dp:>13s} {ph:>16s} {sec:>5s}"
         )
         if "colmap" in r:
             print(f"{'pycolmap, same frames':28s} {'':8s} {'':8s} {100 * r['colmap']['ate_over_path']:8.2f}%")

@@ -155,9 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--poses",
         choices=POSE_SOURCES,
-        default="network",
-        help="the trajectory from the PoseNet (default) or from the depth maps: each step by PnP on optical "
-        "flow, frame t's depth giving the 3-D points (hybrid.reconstruction.odometry)",
+        help="the trajectory from the depth maps (default; each step by PnP on optical flow, frame t's depth "
+        "giving the 3-D points, the PoseNet's step where PnP fails; hybrid.reconstruction.odometry) or from "
+        "the chained PoseNet (the default with --refine, which refines the PoseNet's own edges)",
     )
     p.add_argument(
         "--adapt-seed",

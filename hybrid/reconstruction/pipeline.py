@@ -68,6 +68,9 @@ DEFAULT_VIEWS = 3
 DEFAULT_LOOKUP = 1
 # Pose-graph refinement by default? Chosen from experiments/pose_graph_refinement (README, "Results").
 REFINE_DEFAULT = False
+# The trajectory's default: PnP odometry on the depth maps lowered the ATE against the chained PoseNet on 5 of 5
+# sequences (4 held-out rendered, the real sinus; median ratio 0.40; experiments.pose_graph_refinement).
+POSES_DEFAULT = "depth"
 
 
 def default_out_dir(sequence_path: Path) -> Path:
@@ -113,7 +116,9 @@ class ReconstructOptions:
     adapt_sfm: bool = True  # adapt toward the sequence's own COLMAP poses and sparse depths
     adapt_sfm_weights: tuple[float, float] = (1.0, 1.0)  # their loss weights: pose prior, sparse depth
     adapt_seed: int = 0  # the adaptation's sample order and augmentations
-    poses: str = "network"  # the trajectory from the PoseNet, or "depth": PnP on the depth maps (odometry)
+    # the trajectory: "depth" (PnP odometry on the depth maps), "network" (the chained PoseNet), or None for
+    # "network" with refine (the pose graph refines the network's edges) and "depth" without
+    poses: str | None = None
 
 
 def reconstruct(opts: ReconstructOptions) -> dict:
@@ -139,6 +144,8 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         raise ReconstructionError(_missing_intrinsics_message(seq, path))
     if opts.adapt is not None:
         check_adaptable(opts.adapt, len(seq), path)  # before any work
+    if opts.poses is None:
+        opts = replace(opts, poses="network" if opts.refine else POSES_DEFAULT)
     if opts.poses not in POSE_SOURCES:
         raise ReconstructionError(f"--poses must be one of {', '.join(POSE_SOURCES)}, got {opts.poses!r}")
     if opts.poses == "depth" and opts.refine:

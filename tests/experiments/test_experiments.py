@@ -257,6 +257,9 @@ def test_pose_graph_refinement(checkpoints, tmp_path):
     row = report["rows"][0]
     assert row["frames"] == 6 and row["chained"]["ate_rmse"] > 0 and row["refined"]["ate_rmse"] > 0
     assert report["refinement_lowers_ate_in"] in ("0 of 1", "1 of 1")
+    assert row["depth"]["ate_rmse"] > 0 and row["ate_ratio_depth_over_chained"] == pytest.approx(
+        row["depth"]["ate_rmse"] / row["chained"]["ate_rmse"]
+    )
 
 
 @pytest.mark.slow
