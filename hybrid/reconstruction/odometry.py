@@ -5,10 +5,13 @@ the 3-D points, at a working size of ``ODOMETRY_WIDTH`` pixels across (the full 
 field-of-view mask eroded so the flow at its rim is left out). The steps chain into a trajectory in frame 0's depth
 unit: each next depth map is brought to the chain's scale by the median ratio at the step's inliers. Where PnP fails (too few inliers: a pause, a blur, a featureless frame) the PoseNet's step is kept
 and counted.
+Optional skip edges (t -> t + d by the same PnP) and a pose graph over all edges: measured, not the default
+(docs/trajectory.md).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 
 import cv2
@@ -17,6 +20,7 @@ import numpy as np
 from geometry.camera import resize_intrinsics
 from geometry.two_view import depth_relative_pose
 from hybrid.data.sequence import Sequence
+from hybrid.reconstruction.streaming import refine_trajectory
 
 __all__ = ["ODOMETRY_WIDTH", "POSE_SOURCES", "depth_odometry"]
 
@@ -31,10 +35,14 @@ def depth_odometry(
     mask: np.ndarray | None,
     network_world_from_camera: np.ndarray,
     width: int = ODOMETRY_WIDTH,
+    skip_deltas: tuple[int, ...] = (),
 ) -> tuple[np.ndarray, dict]:
     """World-from-camera ``N,4,4`` poses of ``seq`` (full frames, intrinsics ``K_full``, field of view ``mask``
     or None) chained from PnP steps on the depth maps ``depth_of(i)`` (``H,W`` of the full frames, 0 = none);
-    ``network_world_from_camera`` ``N,4,4`` supplies the steps where PnP fails. Returns (poses, stats)."""
+    ``network_world_from_camera`` ``N,4,4`` supplies the steps where PnP fails. With ``skip_deltas``, PnP
+    also joins each frame t to t + d (frame t's depth at the chain's scale), and the gtsam pose graph
+    (``streaming.refine_trajectory``: edges spanning d frames weighted 1/d) refines the chain over all of
+    them, as ``--refine`` does for the network's own edges. Returns (poses, stats)."""
     n = len(seq)
     H, W = seq.size
     w = min(width, W)
@@ -53,21 +61,35 @@ def depth_odometry(
 
     poses = [np.asarray(network_world_from_camera[0], float)]
     fallbacks, inliers, scales = [], [], [1.0]
-    image_a, depth_a = frame(0), depth(0)
+    edges: dict = {}
+    # the last few frames at the working size, with their depth at the chain's scale, for the skip edges
+    recent: deque = deque(maxlen=max(skip_deltas, default=1) + 1)
+    recent.append((frame(0), depth(0)))
     for i in range(n - 1):
         image_b, depth_b = frame(i + 1), depth(i + 1)
+        image_a, depth_a = recent[-1]
         # frame a's depth at the chain's scale, so each step's translation is in one unit (a depth network's
         # scale wanders from frame to frame)
-        step = depth_relative_pose(image_a, image_b, depth_a * scales[-1], K, small_mask, depth_b=depth_b)
+        step = depth_relative_pose(image_a, image_b, depth_a, K, small_mask, depth_b=depth_b)
         b_from_a = step.b_from_a
         if not step.ok:  # the network's own step, at the chain's scale
             b_from_a = np.linalg.inv(network_world_from_camera[i + 1]) @ network_world_from_camera[i]
             b_from_a[:3, 3] *= scales[-1]
             fallbacks.append(i)
-        scales.append(step.scale_b if step.ok else scales[-1])
+        scales.append(step.scale_b if step.ok else scales[-1])  # b's map to the chain's unit
         inliers.append(step.inliers)
         poses.append(poses[-1] @ np.linalg.inv(b_from_a))
-        image_a, depth_a = image_b, depth_b
+        edges[(i, i + 1)] = np.linalg.inv(b_from_a)
+        for d in skip_deltas:  # t + 1 - d -> t + 1, from the older frame's depth
+            if d <= len(recent):
+                image_s, depth_s = recent[-d]
+                skip = depth_relative_pose(image_s, image_b, depth_s, K, small_mask)
+                if skip.ok:
+                    edges[(i + 1 - d, i + 1)] = np.linalg.inv(skip.b_from_a)
+        recent.append((image_b, depth_b * scales[-1]))
+    chained = np.stack(poses)
+    skips = len(edges) - (n - 1)
+    world_from_camera = refine_trajectory(edges, chained) if skips else chained
     stats = {
         "source": "depth",
         "width": w,
@@ -75,5 +97,7 @@ def depth_odometry(
         "network_steps": fallbacks,
         "median_inliers": float(np.median(inliers)) if inliers else 0.0,
         "depth_scales": [float(x) for x in scales],  # each depth map's factor to the chain's unit
+        "skip_deltas": list(skip_deltas),
+        "skip_edges": skips,
     }
-    return np.stack(poses), stats
+    return world_from_camera, stats

@@ -62,6 +62,14 @@ def test_depth_odometry_keeps_one_scale_and_falls_back_to_the_network_where_pnp_
     naive, _ = depth_odometry(seq, lambda i: depths[i] / depths[i].mean() * 10, r.K, None, network, width=320)
     naive_ate = absolute_trajectory_error(naive, r.world_from_camera, "sim3")["rmse"]
     assert ate["rmse"] < naive_ate or naive_ate / path_length(r.world_from_camera) < 0.02
+    # with skip edges t -> t + 2 in a pose graph: every one found on these textured frames, still on the path
+    graph, stats = depth_odometry(seq, lambda i: depths[i], r.K, None, network, width=320, skip_deltas=(2,))
+    assert stats["skip_edges"] == n - 2
+    assert (
+        absolute_trajectory_error(graph, r.world_from_camera, "sim3")["rmse"]
+        / path_length(r.world_from_camera)
+        < 0.02
+    )
     # a featureless frame: both of its steps keep the network's
     images = r.images.copy()
     images[5] = 128
