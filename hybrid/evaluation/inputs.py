@@ -47,10 +47,12 @@ class Reconstruction:
         return np.load(self.depth_files[i], allow_pickle=False)
 
     def trajectories(self) -> dict[str, np.ndarray]:
-        """``{"refined": .., "unrefined": ..}`` with refinement, else ``{"network": ..}``."""
+        """``{"refined": .., "unrefined": ..}`` with refinement, else ``{"depth_odometry": ..}`` for poses from
+        the depth maps (``--poses depth``) or ``{"network": ..}`` for the chained PoseNet."""
         if self.poses_unrefined is not None:
             return {"refined": self.poses, "unrefined": self.poses_unrefined}
-        return {"network": self.poses}
+        source = (self.info.get("poses") or {}).get("source", "network")
+        return {"depth_odometry" if source == "depth" else "network": self.poses}
 
 
 def read_reconstruction(path: str | os.PathLike) -> Reconstruction:

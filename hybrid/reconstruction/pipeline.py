@@ -392,7 +392,7 @@ def _run_and_write(
     )
     times["colmap_model"] = time.perf_counter() - t0
 
-    trajectories = {"network": unrefined[:, :3, 3]}
+    trajectories = {"depth odometry" if opts.poses == "depth" else "network": unrefined[:, :3, 3]}
     if opts.refine:
         trajectories["refined"] = poses[:, :3, 3]
     (tmp / "trajectory.png").write_bytes(trajectory_figure(trajectories))
