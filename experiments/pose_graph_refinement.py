@@ -32,8 +32,8 @@ SINUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "sinus-liu-seg
 
 def trajectories(model, seq: Sequence, size: tuple[int, int], lookups: int) -> dict[str, np.ndarray]:
     """world_from_camera ``N,4,4`` of ``seq`` as ``hybrid.reconstruct`` computes them: ``chained``
-    (``--poses network``), ``refined`` (``--refine``), ``depth`` (``--poses depth``, the default: chained PnP
-    steps) and ``depth_graph`` (the same with PnP skip edges t -> t + 2, t + 4 in a pose graph)."""
+    (``--poses network``), ``refined`` (``--refine``), ``depth`` (``--poses depth``, the default: PnP steps
+    and skip edges in an inlier-weighted pose graph) and ``depth_chained`` (its PnP steps alone)."""
     plan = plan_frames(seq, *size)
     inference, depths = None, []
     for _, res in run_inference(model, plan, lookups, "cpu", SKIP_DELTAS, progress=False):
@@ -41,14 +41,14 @@ def trajectories(model, seq: Sequence, size: tuple[int, int], lookups: int) -> d
         depths.append(res["depth_full"])
     chained = np.stack(inference.poses)
     depth, _ = depth_odometry(seq, lambda i: depths[i], plan.K_full, plan.mask, chained)
-    graph, _ = depth_odometry(
-        seq, lambda i: depths[i], plan.K_full, plan.mask, chained, skip_deltas=SKIP_DELTAS
+    depth_chained, _ = depth_odometry(
+        seq, lambda i: depths[i], plan.K_full, plan.mask, chained, skip_deltas=()
     )
     return {
         "chained": chained,
         "refined": refine_trajectory(inference.edges, chained),
         "depth": depth,
-        "depth_graph": graph,
+        "depth_chained": depth_chained,
     }
 
 
@@ -93,12 +93,14 @@ def main(argv: list[str] | None = None) -> dict:
             row[kind]["ate_over_path"] = row[kind]["ate_rmse"] / length
         row["ate_ratio_refined_over_chained"] = row["refined"]["ate_rmse"] / row["chained"]["ate_rmse"]
         row["ate_ratio_depth_over_chained"] = row["depth"]["ate_rmse"] / row["chained"]["ate_rmse"]
-        row["ate_ratio_depth_graph_over_depth"] = row["depth_graph"]["ate_rmse"] / row["depth"]["ate_rmse"]
+        row["ate_ratio_depth_over_depth_chained"] = (
+            row["depth"]["ate_rmse"] / row["depth_chained"]["ate_rmse"]
+        )
         rows.append(row)
         print(
             f"{name:28s} ATE RMSE chained {row['chained']['ate_rmse']:.4g}  refined {row['refined']['ate_rmse']:.4g}"
             f"  (x{row['ate_ratio_refined_over_chained']:.2f})  depth {row['depth']['ate_rmse']:.4g}"
-            f"  (x{row['ate_ratio_depth_over_chained']:.2f}; with PnP skip edges {row['depth_graph']['ate_rmse']:.4g})"
+            f"  (x{row['ate_ratio_depth_over_chained']:.2f}; its PnP chain alone {row['depth_chained']['ate_rmse']:.4g})"
         )
     ratios = [r["ate_ratio_refined_over_chained"] for r in rows]
     depth_ratios = [r["ate_ratio_depth_over_chained"] for r in rows]

@@ -5,8 +5,8 @@ the 3-D points, at a working size of ``ODOMETRY_WIDTH`` pixels across (the full 
 field-of-view mask eroded so the flow at its rim is left out). The steps chain into a trajectory in frame 0's depth
 unit: each next depth map is brought to the chain's scale by the median ratio at the step's inliers. Where PnP fails (too few inliers: a pause, a blur, a featureless frame) the PoseNet's step is kept
 and counted.
-Optional skip edges (t -> t + d by the same PnP) and a pose graph over all edges: measured, not the default
-(docs/trajectory.md).
+Skip edges (t -> t + 2, t + 4 by the same PnP) then join the steps in a gtsam pose graph, each edge weighted
+by its inliers (docs/trajectory.md).
 """
 
 from __future__ import annotations
@@ -18,9 +18,10 @@ import cv2
 import numpy as np
 
 from geometry.camera import resize_intrinsics
+from geometry.posegraph import refine_pose_graph
 from geometry.two_view import depth_relative_pose
 from hybrid.data.sequence import Sequence
-from hybrid.reconstruction.streaming import refine_trajectory
+from hybrid.reconstruction.streaming import SKIP_DELTAS
 
 __all__ = ["ODOMETRY_WIDTH", "POSE_SOURCES", "depth_odometry"]
 
@@ -35,14 +36,14 @@ def depth_odometry(
     mask: np.ndarray | None,
     network_world_from_camera: np.ndarray,
     width: int = ODOMETRY_WIDTH,
-    skip_deltas: tuple[int, ...] = (),
+    skip_deltas: tuple[int, ...] = SKIP_DELTAS,
 ) -> tuple[np.ndarray, dict]:
     """World-from-camera ``N,4,4`` poses of ``seq`` (full frames, intrinsics ``K_full``, field of view ``mask``
     or None) chained from PnP steps on the depth maps ``depth_of(i)`` (``H,W`` of the full frames, 0 = none);
-    ``network_world_from_camera`` ``N,4,4`` supplies the steps where PnP fails. With ``skip_deltas``, PnP
-    also joins each frame t to t + d (frame t's depth at the chain's scale), and the gtsam pose graph
-    (``streaming.refine_trajectory``: edges spanning d frames weighted 1/d) refines the chain over all of
-    them, as ``--refine`` does for the network's own edges. Returns (poses, stats)."""
+    ``network_world_from_camera`` ``N,4,4`` supplies the steps where PnP fails. With ``skip_deltas`` (default
+    2 and 4, as ``--refine``), PnP also joins each frame t to t + d (frame t's depth at the chain's scale),
+    and the gtsam pose graph refines the chain over all the edges, each weighted by 1/d times its inliers
+    over the steps' median. ``skip_deltas=()`` gives the plain chain. Returns (poses, stats)."""
     n = len(seq)
     H, W = seq.size
     w = min(width, W)
@@ -62,6 +63,7 @@ def depth_odometry(
     poses = [np.asarray(network_world_from_camera[0], float)]
     fallbacks, inliers, scales = [], [], [1.0]
     edges: dict = {}
+    edge_inliers: dict = {}
     # the last few frames at the working size, with their depth at the chain's scale, for the skip edges
     recent: deque = deque(maxlen=max(skip_deltas, default=1) + 1)
     recent.append((frame(0), depth(0)))
@@ -80,16 +82,25 @@ def depth_odometry(
         inliers.append(step.inliers)
         poses.append(poses[-1] @ np.linalg.inv(b_from_a))
         edges[(i, i + 1)] = np.linalg.inv(b_from_a)
+        edge_inliers[(i, i + 1)] = step.inliers if step.ok else 0
         for d in skip_deltas:  # t + 1 - d -> t + 1, from the older frame's depth
             if d <= len(recent):
                 image_s, depth_s = recent[-d]
                 skip = depth_relative_pose(image_s, image_b, depth_s, K, small_mask)
                 if skip.ok:
                     edges[(i + 1 - d, i + 1)] = np.linalg.inv(skip.b_from_a)
+                    edge_inliers[(i + 1 - d, i + 1)] = skip.inliers
         recent.append((image_b, depth_b * scales[-1]))
     chained = np.stack(poses)
     skips = len(edges) - (n - 1)
-    world_from_camera = refine_trajectory(edges, chained) if skips else chained
+    world_from_camera = chained
+    if skips:
+        # an edge spanning d frames weighs 1/d (as --refine), times its PnP inliers over the steps' median: a
+        # long edge across a blur or a turn, with few inliers, pulls less than a well-supported step
+        ok_counts = [c for (a, b), c in edge_inliers.items() if b - a == 1 and c > 0]
+        med = float(np.median(ok_counts)) if ok_counts else 1.0
+        weights = {k: max(c, 0.1 * med) / med / (k[1] - k[0]) for k, c in edge_inliers.items()}
+        world_from_camera = refine_pose_graph(edges, chained, weights=weights)
     stats = {
         "source": "depth",
         "width": w,

@@ -69,7 +69,7 @@ DEFAULT_LOOKUP = 1
 # Pose-graph refinement by default? Chosen from experiments/pose_graph_refinement (README, "Results").
 REFINE_DEFAULT = False
 # The trajectory's default: PnP odometry on the depth maps lowered the ATE against the chained PoseNet on 5 of 5
-# sequences (4 held-out rendered, the real sinus; median ratio 0.40; experiments.pose_graph_refinement).
+# sequences (4 held-out rendered, the real sinus; median ratio 0.29; experiments.pose_graph_refinement).
 POSES_DEFAULT = "depth"
 
 

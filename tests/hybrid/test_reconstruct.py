@@ -422,35 +422,40 @@ def test_an_unknown_lookup_is_a_usage_error(data, tmp_path, capsys):
 
 def test_poses_from_the_depth_maps_chain_pnp_steps_and_say_where_the_network_filled_in(data, tmp_path):
     from geometry.two_view import depth_relative_pose
+    from hybrid.reconstruction.odometry import depth_odometry
 
     _, seq_dir, ckpt = data
     out = tmp_path / "rec"
     assert (
-        rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--poses", "depth", "--out", str(out), "--quiet"])
-        == 0
-    )
+        rc.main([str(seq_dir), "--checkpoint", str(ckpt), "--out", str(out), "--quiet"]) == 0
+    )  # the default
     info = json.loads((out / INFO_NAME).read_text())
     src = info["poses"]
     assert src["source"] == "depth" and src["steps"] == info["num_frames"] - 1
     assert len(src["depth_scales"]) == info["num_frames"] and src["depth_scales"][0] == 1.0
+    assert src["skip_edges"] > 0
     _, poses = read_tum(out / "poses.txt")
     assert np.isfinite(poses).all()
-    # a step where PnP worked is the PnP pose of the written depth maps (the first: scale 1)
-    assert 0 not in src["network_steps"]  # textured rendered frames
+    assert src["network_steps"] == []  # textured rendered frames: PnP worked on every step
     seq = read_sequence(seq_dir)
+    depth_of = lambda i: np.load(out / "depth" / f"{i:06d}.npy")  # noqa: E731
+    mask = plan_frames(seq, 64, 64).mask
+    # the written trajectory is the odometry of the written depth maps (the network's poses are not used)
+    again, _ = depth_odometry(
+        seq, depth_of, np.asarray(info["K_full"]), mask, np.tile(np.eye(4), (len(seq), 1, 1))
+    )
+    assert np.allclose(again, poses, atol=1e-5)
+    # and the plain chain's first step is the PnP pose of the first depth map (scale 1)
+    chain, _ = depth_odometry(seq, depth_of, np.asarray(info["K_full"]), mask, again, skip_deltas=())
     w = src["width"]
     h = max(8, round(seq.size[0] * w / seq.size[1]))
     K = resize_intrinsics(np.asarray(info["K_full"]), seq.size, (h, w))
     small = [cv2.resize(seq.image(i), (w, h), interpolation=cv2.INTER_AREA) for i in (0, 1)]
-    depth = cv2.resize(np.load(out / "depth" / "000000.npy"), (w, h), interpolation=cv2.INTER_NEAREST)
-    mask = None
-    if seq.mask is not None:
-        mask = (
-            cv2.erode(
-                cv2.resize(seq.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST),
-                np.ones((9, 9), np.uint8),
-            )
-            > 0
-        )
-    step = depth_relative_pose(small[0], small[1], depth, K, mask)
-    assert np.allclose(np.linalg.inv(poses[1]) @ poses[0], step.b_from_a, atol=1e-5)
+    depth = cv2.resize(depth_of(0), (w, h), interpolation=cv2.INTER_NEAREST)
+    step = depth_relative_pose(small[0], small[1], depth, K, None if mask is None else _eroded(mask, w, h))
+    assert np.allclose(np.linalg.inv(chain[1]) @ chain[0], step.b_from_a, atol=1e-5)
+
+
+def _eroded(mask: np.ndarray, w: int, h: int) -> np.ndarray:
+    small = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+    return cv2.erode(small, np.ones((9, 9), np.uint8)) > 0
