@@ -130,7 +130,7 @@ def test_reconstruct_adapt_writes_the_adapted_checkpoint_and_the_figures(world, 
     assert info["model"]["source"] == "adapted"
     html = (out / "report.html").read_text()
     assert "Adaptation" in html and f"{a['photometric_before']:.4f}" in html
-    assert "own COLMAP reconstruction as targets" in html and a["sfm"]["frames"] == 8
+    assert "own COLMAP reconstruction as targets" in html  # what COLMAP found, or "none"
     picture = cv2.imread(str(out / "adapt" / "before_after.png"))
     assert picture is not None and picture.shape[0] > 3 * 64 and "depth before adaptation" in html
 
@@ -180,12 +180,17 @@ def test_self_anchor_needs_no_teacher_and_is_the_unadapted_student(world, tmp_pa
 
 
 def test_adaptation_uses_the_videos_own_colmap_reconstruction_and_says_so(world, tmp_path):
-    _, seq_dir, student = world
+    from geometry.synthetic import render_sequence
+    from hybrid.data.sequence import Sequence
+
+    _, _, student = world
     loaded = load_model(student)
-    seq = read_sequence(seq_dir)
+    # strongly textured frames, large enough for COLMAP to register them reliably (the 128x96 fixture is not)
+    r = render_sequence(scene="surface", frames=10, size=(320, 256), seed=0, texture="strong")
+    seq = Sequence(images=r.images, K=r.K, name="textured")
     res = adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "a", AdaptOptions(steps=2), "cpu", student)
     s = res.summary
-    assert s["sfm"] is not None and s["sfm"]["registered"] >= 2 and s["sfm"]["frames"] == 8
+    assert s["sfm"] is not None and s["sfm"]["registered"] >= 8 and s["sfm"]["frames"] == 10
     assert s["loss_weights"]["sparse_depth"] == 1.0 and s["loss_weights"]["pose_prior"] == 1.0
     assert any(n.startswith("COLMAP registered") for n in s["notes"])
     toml = (tmp_path / "a" / "config.toml").read_text()
