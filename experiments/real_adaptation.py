@@ -23,9 +23,8 @@ import torch
 from scipy.interpolate import griddata
 
 from experiments.common import add_output_argument
-from geometry.sfm import run_colmap
 from geometry.trajectory import absolute_trajectory_error, path_length
-from hybrid.data.sfm_anchor import COLMAP_MAX_SIZE, colmap_frames
+from hybrid.data.sfm_anchor import colmap_frames, colmap_sequence
 from hybrid.data.sinus import read_sinus
 from hybrid.evaluation.depth import sparse_scores
 from hybrid.evaluation.inputs import read_reconstruction
@@ -93,10 +92,8 @@ def _colmap_row(sequence: Path, frames: int | None, work_dir: Path) -> dict:
     and its trajectory. How much of an SfM-anchored figure is the two SfM reconstructions agreeing."""
     sinus = read_sinus(sequence)
     seq = sinus.sequence if frames is None else sinus.sequence.subset(range(min(frames, len(sinus.sequence))))
-    small, K_small = colmap_frames(seq, COLMAP_MAX_SIZE)
-    res = run_colmap(
-        list(small.iter_images()), K_small, work_dir, mask=small.mask, overlap=10, init_min_tri_angle=4.0
-    )
+    small = colmap_frames(seq)
+    res = colmap_sequence(small, work_dir)
     H, W = seq.size
     sx, sy = small.width / W, small.height / H
     yy, xx = np.mgrid[0:H:8, 0:W:8]

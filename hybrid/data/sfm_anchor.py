@@ -17,24 +17,42 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from geometry.camera import resize_intrinsics
-from geometry.sfm import run_colmap
+from geometry.sfm import SfmResult, run_colmap
 from hybrid.data.sequence import Sequence
 
-__all__ = ["SPARSE_POINTS", "SfmAnchor", "colmap_frames", "sfm_anchor"]
+__all__ = ["SPARSE_POINTS", "SfmAnchor", "colmap_frames", "colmap_sequence", "sfm_anchor"]
 
 SPARSE_POINTS = 256  # sparse depths kept per target (the sinus sequence's frames see about 80-150)
 MIN_SHARED_POINTS = 8  # tracks a frame pair must share for its pose to be used
 COLMAP_MAX_SIZE = 1024  # COLMAP runs on frames at most this large (as hybrid.evaluate --colmap)
 
 
-def colmap_frames(seq: Sequence, max_size: int) -> tuple[Sequence, np.ndarray]:
-    """``seq`` resized so that its larger side is at most ``max_size`` (unchanged when it already is), with
-    its K for those frames."""
+def colmap_frames(seq: Sequence, max_size: int = COLMAP_MAX_SIZE) -> Sequence:
+    """``seq`` resized so that its larger side is at most ``max_size`` (itself when it already is); K and
+    mask follow."""
     H, W = seq.size
     s = min(1.0, max_size / max(H, W))
-    small = seq if s >= 1.0 else seq.resized(max(8, round(W * s)), max(8, round(H * s)))
-    return small, resize_intrinsics(seq.require_K(), (H, W), small.size)
+    return seq if s >= 1.0 else seq.resized(max(8, round(W * s)), max(8, round(H * s)))
+
+
+def colmap_sequence(
+    frames: Sequence,
+    work_dir: str | os.PathLike,
+    min_tri_angle: float = 4.0,
+    image_names: list[str] | None = None,
+) -> SfmResult:
+    """COLMAP on ``frames`` (K known, their mask; :func:`colmap_frames` sizes them), each frame matched with the
+    next 10: what the adaptation's targets and ``hybrid.evaluate --colmap`` both run. Raises
+    ``geometry.sfm.SfmError`` when COLMAP reconstructs nothing."""
+    return run_colmap(
+        list(frames.iter_images()),
+        frames.require_K(),
+        work_dir,
+        image_names=image_names,
+        mask=frames.mask,
+        overlap=10,
+        init_min_tri_angle=min_tri_angle,
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,15 +134,9 @@ def sfm_anchor(
 
     Raises ``geometry.sfm.SfmError`` when COLMAP reconstructs nothing.
     """
-    small, K_small = colmap_frames(seq, max_size)
-    res = run_colmap(
-        list(small.iter_images()),
-        K_small,
-        work_dir,
-        mask=small.mask,
-        overlap=10,
-        init_min_tri_angle=min_tri_angle,
-    )
+    small = colmap_frames(seq, max_size)
+    res = colmap_sequence(small, work_dir, min_tri_angle)
+    K_small = small.require_K()
     K_net = np.asarray(K_net, float)
     W, H = size_net
     scale = np.array([K_net[0, 0] / K_small[0, 0], K_net[1, 1] / K_small[1, 1]])

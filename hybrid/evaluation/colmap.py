@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from geometry.sfm import SfmError, run_colmap, write_colmap_model
+from geometry.sfm import SfmError, write_colmap_model
 from geometry.trajectory import absolute_trajectory_error, path_length
 from hybrid.data.sequence import Sequence
-from hybrid.data.sfm_anchor import colmap_frames
+from hybrid.data.sfm_anchor import colmap_frames, colmap_sequence
 from hybrid.evaluation.depth import sparse_scores
 from hybrid.evaluation.inputs import GroundTruth, Reconstruction
 
@@ -31,20 +31,12 @@ def colmap_check(
     n = len(frames)
     K = np.asarray(rec.info["K_full"], float)
     H, W = frames.size
-    small, K_small = colmap_frames(replace(frames, K=K), max_size)
+    small = colmap_frames(replace(frames, K=K), max_size)
     sx, sy = small.width / W, small.height / H
     entry: dict = {"n_frames": n, "colmap_size": [small.width, small.height], "ok": False, "registered": 0}
     t0 = time.perf_counter()
     try:
-        res = run_colmap(
-            list(small.iter_images()),
-            K_small,
-            work_dir,
-            image_names=rec.info["frame_names"],
-            mask=small.mask,
-            overlap=10,
-            init_min_tri_angle=min_tri_angle,
-        )
+        res = colmap_sequence(small, work_dir, min_tri_angle, image_names=rec.info["frame_names"])
     except SfmError as e:
         entry["error"] = str(e)
         entry["seconds"] = time.perf_counter() - t0

@@ -58,10 +58,9 @@ def test_depth_odometry_keeps_one_scale_and_falls_back_to_the_network_where_pnp_
     assert stats["network_steps"] == [] and stats["steps"] == n - 1
     ate = absolute_trajectory_error(poses, r.world_from_camera, "sim3")
     assert ate["rmse"] / path_length(r.world_from_camera) < 0.02, ate
-    # without the scale carried along the chain the same steps drift: the check above can fail
-    naive, _ = depth_odometry(seq, lambda i: depths[i] / depths[i].mean() * 10, r.K, None, network, width=320)
-    naive_ate = absolute_trajectory_error(naive, r.world_from_camera, "sim3")["rmse"]
-    assert ate["rmse"] < naive_ate or naive_ate / path_length(r.world_from_camera) < 0.02
+    # the scale carried along the chain undoes each map's own factor: map i times its scale is one depth unit
+    carried = np.log(np.asarray(stats["depth_scales"]) * wander)
+    assert np.abs(carried - carried[0]).max() < 0.02, carried
     # with skip edges t -> t + 2 in a pose graph: every one found on these textured frames, still on the path
     graph, stats = depth_odometry(seq, lambda i: depths[i], r.K, None, network, width=320, skip_deltas=(2,))
     assert stats["skip_edges"] == n - 2

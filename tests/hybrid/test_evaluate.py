@@ -223,7 +223,7 @@ def test_a_colmap_failure_is_recorded_and_keeps_the_network_results(evaluated, t
     def fails(*args, **kwargs):
         raise SfmError("COLMAP registered no frame: 10 images, 12 SIFT features per image; too few features")
 
-    monkeypatch.setattr(colmap_check_module, "run_colmap", fails)
+    monkeypatch.setattr(colmap_check_module, "colmap_sequence", fails)
     assert ev.main([str(copy), "--gt", str(seq), "--colmap", "--views", "", "--quiet"]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and "COLMAP registered no frame" in err[0]
