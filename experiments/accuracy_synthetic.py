@@ -37,7 +37,7 @@ SCENES = ("lumen", "surface")
 def predict(model, seq, num_sources: int, lookup: int | str = 1) -> list[np.ndarray]:
     """Streaming depth of every frame of ``seq`` with up to ``num_sources`` cached lookup frames."""
     K = torch.from_numpy(seq.K).float()[None]
-    stream = StreamingDepth(model, K, num_sources=num_sources, lookup=lookup)
+    stream = StreamingDepth(model, K, num_sources=num_sources, lookup=lookup, mask=seq.mask)
     return [stream.push(frame[None])["depth"][0, 0].numpy() for frame in frames_tensor(seq.images)]
 
 

@@ -32,6 +32,7 @@ __all__ = [
     "prior_tensors",
     "fit_translation_length",
     "with_fitted_length",
+    "with_translation_length",
     "fitted_priors",
 ]
 
@@ -306,12 +307,18 @@ def with_fitted_length(
         raise ValueError(f"points must be B,2,N,2, got {tuple(points.shape)}")
     b_from_a = b_from_a.to(depth.dtype)
     points = points.to(depth.dtype)
-    direction = b_from_a[:, :3, 3] / b_from_a[:, :3, 3].norm(dim=-1, keepdim=True).clamp(min=1e-12)
-    unit = b_from_a.clone()
-    unit[:, :3, 3] = direction
+    unit = with_translation_length(b_from_a, torch.ones_like(b_from_a[:, 0, 0]))
     length = fit_translation_length(depth, points[:, 0], points[:, 1], unit, K, weights=weights)
-    out = unit.clone()
-    out[:, :3, 3] = direction * length[:, None]
+    return with_translation_length(unit, length)
+
+
+def with_translation_length(b_from_a: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
+    """``b_from_a`` ``...,4,4`` with its rotation and translation direction kept and the translation's length
+    set to ``length`` ``...`` (a zero translation stays zero)."""
+    t = b_from_a[..., :3, 3]
+    direction = t / t.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    out = b_from_a.clone()
+    out[..., :3, 3] = direction * length.to(b_from_a.dtype)[..., None]
     return out
 
 

@@ -19,7 +19,7 @@ from hybrid.errors import ConfigError
 from learning import defaults
 from learning.depth_net import COST_NORMALISATIONS, MATCHING_FEATURES
 from learning.losses import TERM_NAMES, LossWeights
-from learning.model import PATCH_MODES, RANGE_SOURCES
+from learning.model import COST_VOLUME_POSES, PATCH_MODES, RANGE_SOURCES
 from learning.teacher import POSE_SOURCES, TeacherLossWeights
 
 __all__ = [
@@ -69,6 +69,9 @@ class ModelConfig:
     # "random" (or ImageNet via pretrained_path) or "teacher": the student's PoseNet starts from the trained
     # teacher's (same architecture).
     pose_init: str = "random"
+    # The cost volume's lookup poses: "posenet" (paper) or "two_view" (the classical rotation and direction where
+    # trusted, with the PoseNet's length, as the photometric term warps; needs loss.pose_prior > 0)
+    cost_volume_poses: str = "posenet"
 
 
 @dataclass
@@ -396,6 +399,15 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     if cfg.loss.consistency_mask and (cfg.loss.cross_teaching <= 0 or not cfg.model.cost_volume):
         raise ConfigError(
             f"{source}: loss.consistency_mask needs a teacher (loss.cross_teaching > 0) and a cost volume"
+        )
+    if cfg.model.cost_volume_poses not in COST_VOLUME_POSES:
+        raise ConfigError(
+            f"{source}: model.cost_volume_poses must be one of {', '.join(COST_VOLUME_POSES)}, "
+            f"got {cfg.model.cost_volume_poses!r}"
+        )
+    if cfg.model.cost_volume_poses == "two_view" and cfg.loss.pose_prior <= 0:
+        raise ConfigError(
+            f"{source}: model.cost_volume_poses=two_view needs loss.pose_prior > 0 (the prior is computed then)"
         )
     if cfg.loss.pose_prior_in_photometric and cfg.loss.pose_prior <= 0:
         raise ConfigError(

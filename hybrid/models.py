@@ -107,6 +107,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             scale_band_mm=tuple(cfg.loss.scale_band_mm),
             prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,
             consistency_mask=cfg.loss.consistency_mask,
+            cost_volume_poses=m.cost_volume_poses,
         )
     )
 

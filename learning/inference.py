@@ -16,10 +16,12 @@ import collections
 import time
 from contextlib import contextmanager
 
+import numpy as np
 import torch
 from torch import nn
 
 from geometry.camera import inverse_se3, sweep_span
+from geometry.two_view import relative_pose, with_translation_length
 from learning.depth_net import feature_intrinsics
 
 __all__ = [
@@ -179,9 +181,15 @@ class StreamingDepth:
       (:func:`geometry.camera.sweep_span` with the chained poses), as keyframe-based SLAM picks frames by
       baseline; where fewer reach it, those with the widest sweep. Pauses then do not starve the cost volume.
 
+    A student trained with ``cost_volume_poses = "two_view"`` (its settings say so) gets, for each chosen
+    lookup frame, the classical two-view rotation and direction (:func:`geometry.two_view.relative_pose` on the
+    two frames, inside ``mask`` ``H,W`` when given) with the chained pose's translation length, where that
+    estimate passes its checks, as in its training; the chained pose elsewhere.
+
     ``push(frame)`` returns ``depth`` ``1,1,H,W``, ``world_from_camera`` ``4,4`` (the first frame is the
     world; later ones chain the pose network's consecutive relative poses), ``sources_used``,
-    ``source_ages`` (frames back, newest first), ``sweep_px`` (their sweep spans) and ``times``.
+    ``source_ages`` (frames back, newest first), ``sweep_px`` (their sweep spans), ``two_view_sources`` (how
+    many of them took the classical pose) and ``times``.
     """
 
     def __init__(
@@ -192,6 +200,7 @@ class StreamingDepth:
         lookup: int | str = 1,
         min_sweep_px: float = MIN_SWEEP_PX,
         buffer: int | None = None,
+        mask=None,
     ):
         if num_sources < 0:
             raise ValueError(f"num_sources must be >= 0, got {num_sources}")
@@ -203,8 +212,13 @@ class StreamingDepth:
         self.K = K
         self.num_sources = num_sources
         self.min_sweep_px = float(min_sweep_px)
+        settings = getattr(model, "settings", None)
+        self.two_view = num_sources > 0 and getattr(settings, "cost_volume_poses", "posenet") == "two_view"
+        self.mask = None if mask is None else np.asarray(torch.as_tensor(mask).cpu()) > 0.5
+        self.K_np = K[0].detach().cpu().double().numpy()
         size = buffer if self.lookup == LOOKUP_PARALLAX else num_sources * self.lookup
         self.cache: collections.deque = collections.deque(maxlen=max(1, size))
+        self.images: collections.deque = collections.deque(maxlen=max(1, size))  # frames, for two_view
         self.prev_image: torch.Tensor | None = None
         self.world_from_prev: torch.Tensor | None = None
         self.count = 0
@@ -215,6 +229,18 @@ class StreamingDepth:
         K_feat = feature_intrinsics(self.K, self.model.depth_net.matching_stride)[0]
         hw = self.cache[0][0].shape[-2:]
         return sweep_span(K_feat, src_from_tgt, float(r.d_min), float(r.d_max), hw, 2).tolist()
+
+    def _two_view(self, poses: list[torch.Tensor], images: list[np.ndarray], image: np.ndarray) -> int:
+        """Put the classical rotation and direction (``image`` -> each cached image) into ``poses``
+        (``1,4,4`` src_from_tgt, in place) where the estimate is trusted; returns how many."""
+        count = 0
+        for k, (pose, source) in enumerate(zip(poses, images, strict=True)):
+            est = relative_pose(image, source, self.K_np, mask=self.mask)
+            if est.ok:
+                classical = torch.as_tensor(est.b_from_a, dtype=pose.dtype, device=pose.device)[None]
+                poses[k] = with_translation_length(classical, pose[:, :3, 3].norm(dim=-1))
+                count += 1
+        return count
 
     def _sources(self, world_from_cam: torch.Tensor) -> tuple[list, list, list[int], list[float]]:
         """The chosen cached features and their ``1,4,4`` src_from_tgt poses, newest first, their ages and
@@ -251,6 +277,11 @@ class StreamingDepth:
                 cur_from_prev = self.model.pose_net(self.prev_image, frame)
                 world_from_cam = self.world_from_prev @ inverse_se3(cur_from_prev)
             sources, poses, ages, spans = self._sources(world_from_cam)
+            image = frame[0].permute(1, 2, 0).cpu().numpy() if self.two_view else None
+            two_view = 0
+            if sources and self.two_view:
+                cached = [self.images[len(self.cache) - a] for a in ages]
+                two_view = self._two_view(poses, cached, image)
             if sources:
                 feats = torch.stack(sources, 1)  # 1,V,C,h,w
                 src_from_tgt = torch.stack(poses, 1)  # 1,V,4,4
@@ -263,6 +294,8 @@ class StreamingDepth:
         if self.num_sources > 0:
             # The target's matching features were computed by the forward pass itself: cache them.
             self.cache.append((out["matching_features"], world_from_cam))
+            if self.two_view:
+                self.images.append(image)
         self.prev_image, self.world_from_prev = frame, world_from_cam
         self.count += 1
         return {
@@ -271,6 +304,7 @@ class StreamingDepth:
             "sources_used": len(sources),
             "source_ages": ages,
             "sweep_px": spans,
+            "two_view_sources": two_view,
             "times": times,
             "outputs": out,
         }

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geometry.two_view import fitted_priors
+from geometry.two_view import fitted_priors, with_translation_length
 from geometry.warp import warp_image
 from learning import defaults
 from learning.appearance import AppearanceSimulator
@@ -41,11 +41,18 @@ from learning.losses import (
 from learning.patchmatch import LearnablePatchmatch, patch_photometric_loss
 from learning.pose_net import PoseNet
 
-__all__ = ["PATCH_MODES", "ModelSettings", "MultiFrameDepthModel"]
+__all__ = [
+    "COST_VOLUME_POSES",
+    "PATCH_MODES",
+    "ModelSettings",
+    "MultiFrameDepthModel",
+    "lookup_poses_from_prior",
+]
 
 
 PATCH_MODES = ("pixel", "fixed", "learnable")
 RANGE_SOURCES = ("student", "teacher")
+COST_VOLUME_POSES = ("posenet", "two_view")
 
 
 @dataclass(frozen=True)
@@ -86,8 +93,18 @@ class ModelSettings:
     # ManyDepth's consistency mask: cross-teaching only where the cost volume is not trusted (its lowest-cost
     # depth disagrees with the teacher's, or the sample is augmented), the photometric term only where it is.
     consistency_mask: bool = False
+    # The cost volume's lookup poses: the PoseNet's ("posenet", the paper and ManyDepth), or "two_view": where
+    # the batch's classical two-view pose of a lookup frame is trusted, its rotation and direction with the
+    # PoseNet's translation length (the length the pose-prior term trains), so that the cost volume warps as
+    # the photometric term does; the PoseNet's pose elsewhere. Inference does the same
+    # (learning.inference.StreamingDepth).
+    cost_volume_poses: str = "posenet"
 
     def __post_init__(self) -> None:
+        if self.cost_volume_poses not in COST_VOLUME_POSES:
+            raise ValueError(
+                f"cost_volume_poses must be one of {COST_VOLUME_POSES}, got {self.cost_volume_poses!r}"
+            )
         if self.patch not in PATCH_MODES:
             raise ValueError(f"patch must be one of {PATCH_MODES}, got {self.patch!r}")
         if self.range_source not in RANGE_SOURCES:
@@ -100,6 +117,29 @@ def _at_keypoints(region: torch.Tensor, keypoints_xy: torch.Tensor) -> torch.Ten
     x = keypoints_xy[..., 0].round().long().clamp(0, W - 1)
     y = keypoints_xy[..., 1].round().long().clamp(0, H - 1)
     return region[:, 0].flatten(1).gather(1, y * W + x)
+
+
+def lookup_poses_from_prior(
+    src_from_tgt: torch.Tensor,
+    lookup: torch.Tensor,
+    loss_sources: torch.Tensor,
+    prior: torch.Tensor,
+    prior_valid: torch.Tensor,
+) -> torch.Tensor:
+    """The lookup poses ``B,V,4,4`` (the PoseNet's) with the classical two-view rotation and direction put in
+    where a lookup frame is also a loss source whose prior is trusted, keeping the PoseNet's translation
+    length. lookup ``V`` and loss_sources ``S``: frame indices; prior ``B,S,4,4`` (unit translation); prior_valid
+    ``B,S`` bool."""
+    out = src_from_tgt.clone()
+    sources = [int(i) for i in loss_sources]
+    for v, i in enumerate(int(i) for i in lookup):
+        if i not in sources:  # lookups beyond t-k have no prior
+            continue
+        j = sources.index(i)
+        length = src_from_tgt[:, v, :3, 3].norm(dim=-1)
+        classical = with_translation_length(prior[:, j].to(src_from_tgt), length)
+        out[:, v] = torch.where(prior_valid[:, j].bool()[:, None, None], classical, src_from_tgt[:, v])
+    return out
 
 
 class MultiFrameDepthModel(nn.Module):
@@ -212,6 +252,10 @@ class MultiFrameDepthModel(nn.Module):
         sources = images_aug[:, lookup]  # B,V,3,H,W
         # The cost volume's poses carry no gradient (ManyDepth): the pose is learned from the losses.
         src_from_tgt = torch.stack([poses[int(offsets[i])] for i in lookup], 1).detach()
+        if self.settings.cost_volume_poses == "two_view" and "pose_prior" in batch:
+            src_from_tgt = lookup_poses_from_prior(
+                src_from_tgt, lookup, batch["loss_sources"][0], batch["pose_prior"], batch["pose_prior_valid"]
+            )
         static = batch["static"].bool()
         if static.any():
             # ManyDepth's static-camera augmentation: the lookup frames become the target, the predicted pose

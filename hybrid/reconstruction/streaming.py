@@ -48,11 +48,12 @@ class SequenceInference:
         device: torch.device | str = "cpu",
         skip_deltas: tuple[int, ...] = SKIP_DELTAS,
         lookup: int | str = 1,
+        mask: np.ndarray | None = None,
     ):
         self.device = torch.device(device)
         self.model = model
         K = torch.as_tensor(np.asarray(K_net), dtype=torch.float32, device=self.device)[None]
-        self.stream = StreamingDepth(model, K, num_sources=num_sources, lookup=lookup)
+        self.stream = StreamingDepth(model, K, num_sources=num_sources, lookup=lookup, mask=mask)
         self.skip_deltas = tuple(int(d) for d in skip_deltas)
         self.recent: deque = deque(maxlen=max(self.skip_deltas, default=0) or 1)
         self.poses: list[np.ndarray] = []
@@ -112,7 +113,9 @@ def run_inference(
     when leaving early, so that its progress bar ends its line at once."""
     from tqdm import tqdm
 
-    inference = SequenceInference(model, plan.K_net, num_sources, device, skip_deltas, lookup)
+    inference = SequenceInference(
+        model, plan.K_net, num_sources, device, skip_deltas, lookup, plan.net_sequence.mask
+    )
     n = len(plan.net_sequence)
     with tqdm(
         range(n), desc=desc, unit="frame", disable=not progress, file=sys.stderr, mininterval=0.5

@@ -11,7 +11,12 @@ import torch
 from geometry.camera import pixel_grid
 from geometry.synthetic import render_sequence
 from geometry.trajectory import rotation_angle
-from geometry.two_view import fit_translation_length, fitted_priors, relative_pose
+from geometry.two_view import (
+    fit_translation_length,
+    fitted_priors,
+    relative_pose,
+    with_translation_length,
+)
 
 
 def _angles(true: np.ndarray, est: np.ndarray) -> tuple[float, float]:
@@ -186,3 +191,19 @@ def test_translation_length_bad_inputs():
         fit_translation_length(depth, pts, pts[:, :3], pose, K)
     with pytest.raises(ValueError, match="4,4"):
         fit_translation_length(depth, pts, pts, pose[:, :3], K)
+
+
+def test_with_translation_length_keeps_rotation_and_direction():
+    angle = 0.3
+    pose = torch.eye(4).repeat(2, 3, 1, 1)
+    pose[..., 0, 0] = pose[..., 1, 1] = math.cos(angle)
+    pose[..., 0, 1], pose[..., 1, 0] = -math.sin(angle), math.sin(angle)
+    pose[..., :3, 3] = torch.tensor([3.0, 0.0, -4.0])  # length 5
+    pose[1, 2, :3, 3] = 0.0  # no translation: stays none
+    length = torch.tensor([[2.0, 10.0, 0.5], [1.0, 1.0, 7.0]])
+    out = with_translation_length(pose, length)
+    torch.testing.assert_close(out[..., :3, :3], pose[..., :3, :3])
+    torch.testing.assert_close(out[0, 0, :3, 3], torch.tensor([1.2, 0.0, -1.6]))
+    torch.testing.assert_close(out[..., :2, 3].norm(dim=-1)[0], torch.tensor([1.2, 6.0, 0.3]))
+    torch.testing.assert_close(out[1, 2, :3, 3], torch.zeros(3))
+    torch.testing.assert_close(out[:, :2, :3, 3].norm(dim=-1), length[:, :2])

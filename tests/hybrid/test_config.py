@@ -37,6 +37,7 @@ PAPER = {
         "cost_volume_chunk": 0,
         "translation_scale": 100.0,
         "pose_init": "random",
+        "cost_volume_poses": "posenet",  # the paper: the PoseNet's poses
     },
     "loss": {
         "patch": 1.0,  # lambda_1 .. lambda_4 of Eq. 14
@@ -175,6 +176,8 @@ def test_toml_round_trip():
         ("loss.cross_teaching=-1", ">= 0"),
         ("teacher.pose_source=two_view", "teacher.pose_source"),
         ("loss.pose_prior_in_photometric=true", "needs loss.pose_prior"),
+        ("model.cost_volume_poses=two_view", "cost_volume_poses=two_view needs loss.pose_prior"),
+        ("model.cost_volume_poses=colmap", "model.cost_volume_poses must be one of"),
         ("data.width=100", "multiples of 32"),
         ("lossweights", "key=value"),
         ("data.frame_step_max=0", "frame_step_max"),

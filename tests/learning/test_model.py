@@ -1,9 +1,13 @@
 """The full model's training step and its test-time inference (batch and streaming)."""
 
+import numpy as np
 import pytest
 import torch
 
 from geometry.keypoints import select_keypoints
+from geometry.synthetic import render_sequence
+from geometry.trajectory import rotation_angle
+from geometry.two_view import relative_pose, with_translation_length
 from learning.inference import StreamingDepth, predict_batch
 from learning.losses import LossWeights, median_align
 from learning.model import ModelSettings, MultiFrameDepthModel
@@ -407,3 +411,74 @@ def test_the_range_can_follow_the_teachers_depth_in_the_students_scale():
     assert float(r.d_max) / float(r.d_min) > 6.0
     with pytest.raises(ValueError, match="range_source"):
         ModelSettings(range_source="colmap")
+
+
+def _rotation_z(angle: float) -> torch.Tensor:
+    T = torch.eye(4)
+    T[0, 0] = T[1, 1] = torch.cos(torch.tensor(angle))
+    T[0, 1] = -torch.sin(torch.tensor(angle))
+    T[1, 0] = torch.sin(torch.tensor(angle))
+    return T
+
+
+@pytest.mark.parametrize("mode", ["posenet", "two_view"])
+def test_two_view_cost_volume_poses_take_the_trusted_prior_with_the_posenet_length(mode):
+    """The cost volume warps as the photometric term does: the classical rotation and direction where the
+    lookup frame's prior is trusted, the PoseNet's length; the PoseNet's pose where it is not."""
+    torch.manual_seed(0)
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8, cost_volume_poses=mode)).eval()
+    batch = _batch(static=(False, False))
+    prior = torch.eye(4).repeat(2, 2, 1, 1)
+    prior[:, 0] = _rotation_z(0.1)
+    prior[:, 0, :3, 3] = torch.tensor([0.0, 0.6, -0.8])  # unit translation, as the dataset's
+    batch["pose_prior"] = prior
+    batch["pose_prior_valid"] = torch.tensor([[True, True], [False, True]])
+    with torch.no_grad():
+        poses = model.predict_poses(batch["images_aug"], batch["offsets"])
+        _, src_from_tgt, _, _ = model.cost_volume_inputs(batch, batch["images_aug"], poses)
+    posenet = poses[-1]
+    if mode == "posenet":
+        torch.testing.assert_close(src_from_tgt[:, 0], posenet)
+        return
+    length = posenet[0, :3, 3].norm()
+    torch.testing.assert_close(src_from_tgt[0, 0, :3, :3], prior[0, 0, :3, :3])
+    torch.testing.assert_close(src_from_tgt[0, 0, :3, 3], prior[0, 0, :3, 3] * length)
+    torch.testing.assert_close(src_from_tgt[1, 0], posenet[1])  # not trusted: the PoseNet's pose
+    assert not torch.allclose(src_from_tgt[0, 0], posenet[0], atol=1e-3)
+
+
+def test_streaming_with_two_view_cost_volume_poses_matches_with_the_classical_pose():
+    seq = render_sequence(scene="lumen", frames=8, size=(128, 96), seed=1000)
+    K = torch.from_numpy(seq.K).float()[None]
+    frames = [torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255 for im in seq.images]
+    torch.manual_seed(0)
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8, cost_volume_poses="two_view")).eval()
+    stream = StreamingDepth(model, K, num_sources=1, lookup=3, mask=seq.mask)
+    results = [stream.push(f) for f in frames]
+    assert [r["two_view_sources"] for r in results[:4]][0] == 0  # no source yet
+    t = next(i for i in range(3, 8) if results[i]["two_view_sources"] == 1)
+    world = [r["world_from_camera"] for r in results]
+    chained = torch.linalg.inv(world[t - 3]) @ world[t]
+    image = lambda i: frames[i][0].permute(1, 2, 0).numpy()  # noqa: E731
+    est = relative_pose(image(t), image(t - 3), seq.K.astype(float), mask=seq.mask)
+    assert est.ok
+    classical = with_translation_length(torch.from_numpy(est.b_from_a).float(), chained[:3, 3].norm())
+    with torch.no_grad():
+        run = lambda pose: model(frames[t], frames[t - 3][None], pose[None, None], K)["depth"]  # noqa: E731
+        with_classical, with_chained = run(classical), run(chained)
+    torch.testing.assert_close(results[t]["depth"], with_classical, atol=1e-4, rtol=1e-4)
+    assert not torch.allclose(with_classical, with_chained, atol=1e-4)
+    # and the classical rotation and direction are the true ones
+    true = torch.from_numpy(np.linalg.inv(seq.world_from_camera[t - 3]) @ seq.world_from_camera[t]).float()
+    assert float(rotation_angle((classical[:3, :3] @ true[:3, :3].T).numpy())) < 0.05
+    cos = torch.nn.functional.cosine_similarity(classical[:3, 3], true[:3, 3], dim=0)
+    assert float(cos) > 0.9
+
+
+def test_a_posenet_student_streams_without_classical_poses():
+    torch.manual_seed(0)
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8)).eval()
+    K = torch.tensor([[[60.0, 0, 47.5], [0, 60, 31.5], [0, 0, 1]]])
+    stream = StreamingDepth(model, K, num_sources=1)
+    assert not stream.two_view
+    assert [stream.push(torch.rand(1, 3, 64, 96))["two_view_sources"] for _ in range(3)] == [0, 0, 0]
