@@ -55,6 +55,7 @@ __all__ = [
     "check_adaptable",
     "find_teacher",
     "photometric_error",
+    "sfm_notes",
     "probe_dataset",
     "MIN_FRAMES",
 ]
@@ -63,6 +64,9 @@ logger = logging.getLogger(__name__)
 
 ADAPT_OVERRIDES = ("loss.pose_prior=0", "loss.pose_prior_in_photometric=false")
 MIN_FRAMES = 5  # fewer frames give too few triplets to fit a network to without overfitting them at once
+FEW_REGISTERED = (
+    0.5  # below this fraction of registered frames the report warns that the SfM targets are partial
+)
 
 
 @dataclass
@@ -195,6 +199,23 @@ def photometric_error(model: MultiFrameDepthModel, dataset: TripletDataset, devi
     return total / max(count, 1)
 
 
+def sfm_notes(stats: dict) -> list[str]:
+    """What the report says of the COLMAP targets (``SfmAnchor.stats``): what COLMAP found, and a warning
+    when it registered fewer than ``FEW_REGISTERED`` of the frames."""
+    registered, frames = stats["registered"], stats["frames"]
+    notes = [
+        f"COLMAP registered {registered} of {frames} frames ({stats['points']} points): "
+        "its poses are the pose prior and its sparse depths a depth target"
+    ]
+    if registered < FEW_REGISTERED * frames:
+        notes.append(
+            f"COLMAP registered only {registered} of {frames} frames: the other {frames - registered} adapt "
+            "without SfM targets (the paper's losses alone), and a reconstruction this partial is more often "
+            "wrong; compare the adapted depth maps with the unadapted ones, or use --no-adapt-sfm"
+        )
+    return notes
+
+
 def _with_sfm_anchor(
     cfg: TrainConfig, seq: Sequence, opts: AdaptOptions, work_dir: Path, notes: list[str]
 ) -> tuple[TrainConfig, TripletDataset, dict | None]:
@@ -217,10 +238,9 @@ def _with_sfm_anchor(
     finally:
         shutil.rmtree(work_dir, ignore_errors=True)
     stats = {**anchor.stats, "seconds": time.perf_counter() - t0}
-    notes.append(
-        f"COLMAP registered {stats['registered']} of {stats['frames']} frames ({stats['points']} points): "
-        "its poses are the pose prior and its sparse depths a depth target"
-    )
+    notes.extend(sfm_notes(stats))
+    if stats["registered"] < FEW_REGISTERED * stats["frames"]:
+        logger.warning(notes[-1])
     dataset.attach_sparse_anchors([anchor])
     return with_sfm, dataset, stats
 

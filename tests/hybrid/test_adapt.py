@@ -17,7 +17,14 @@ from hybrid.data.readers import read_sequence
 from hybrid.data.synthetic import generate_sequence
 from hybrid.models import build_student, build_teacher, load_model
 from hybrid.reconstruction.report import INFO_NAME
-from hybrid.training.adapt import AdaptOptions, adapt_student, find_teacher, photometric_error, probe_dataset
+from hybrid.training.adapt import (
+    AdaptOptions,
+    adapt_student,
+    find_teacher,
+    photometric_error,
+    probe_dataset,
+    sfm_notes,
+)
 
 
 def _save(path: Path, cfg, kind: str) -> Path:
@@ -222,3 +229,11 @@ def test_adaptation_goes_on_without_colmap_when_it_reconstructs_nothing(world, t
     assert any("COLMAP could not reconstruct the sequence" in n for n in s["notes"])
     assert "COLMAP could not reconstruct" in caplog.text
     assert res.checkpoint.is_file() and not (tmp_path / "a" / "_sfm").exists()
+
+
+def test_a_partial_colmap_reconstruction_is_reported_as_such():
+    full = sfm_notes({"registered": 35, "frames": 35, "points": 570})
+    assert len(full) == 1 and "registered 35 of 35 frames (570 points)" in full[0]
+    partial = sfm_notes({"registered": 12, "frames": 35, "points": 90})
+    assert len(partial) == 2 and "only 12 of 35 frames" in partial[1] and "other 23" in partial[1]
+    assert len(sfm_notes({"registered": 18, "frames": 35, "points": 90})) == 1  # just over half
