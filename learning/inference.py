@@ -200,7 +200,7 @@ class StreamingDepth:
         lookup: int | str = 1,
         min_sweep_px: float = MIN_SWEEP_PX,
         buffer: int | None = None,
-        mask=None,
+        mask: np.ndarray | torch.Tensor | None = None,
     ):
         if num_sources < 0:
             raise ValueError(f"num_sources must be >= 0, got {num_sources}")
