@@ -23,6 +23,7 @@ import torch
 from scipy.interpolate import griddata
 
 from experiments.common import add_output_argument
+from geometry.camera import scale_pixels
 from geometry.trajectory import absolute_trajectory_error, path_length
 from hybrid.data.sfm_anchor import colmap_frames, colmap_sequence
 from hybrid.data.sinus import read_sinus
@@ -95,14 +96,14 @@ def _colmap_row(sequence: Path, frames: int | None, work_dir: Path) -> dict:
     small = colmap_frames(seq)
     res = colmap_sequence(small, work_dir)
     H, W = seq.size
-    sx, sy = small.width / W, small.height / H
+    sx, sy = W / small.width, H / small.height  # COLMAP's pixels -> the full frames'
     yy, xx = np.mgrid[0:H:8, 0:W:8]
     maps = {}
     for i in res.registered.tolist():
         xy, z, _ = res.inlier_observations(i)
         if len(z) < 4:
             continue
-        full = np.stack([(xy[:, 0] + 0.5) / sx - 0.5, (xy[:, 1] + 0.5) / sy - 0.5], 1)
+        full = scale_pixels(xy, sx, sy)
         lin = griddata(full, z, (xx, yy), method="linear")
         lin = np.where(np.isfinite(lin), lin, griddata(full, z, (xx, yy), method="nearest"))
         dense = cv2.resize(lin.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)

@@ -21,6 +21,7 @@ __all__ = [
     "check_intrinsics",
     "check_poses",
     "scale_intrinsics",
+    "scale_pixels",
     "resize_intrinsics",
     "crop_intrinsics",
     "resize_depth",
@@ -70,6 +71,13 @@ def scale_intrinsics(K, sx: float, sy: float):
     K2[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
     K2[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
     return K2
+
+
+def scale_pixels(xy: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Pixel positions ``...,2`` (x, y; centres at integers) in an image resized by ``sx`` (width) and ``sy``:
+    x -> (x + 0.5) * sx - 0.5, as :func:`scale_intrinsics` moves the principal point."""
+    xy = np.asarray(xy, dtype=np.float64)
+    return (xy + 0.5) * np.array([sx, sy]) - 0.5
 
 
 def resize_intrinsics(K, src_hw: tuple[int, int], dst_hw: tuple[int, int]):

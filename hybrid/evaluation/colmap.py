@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geometry.camera import scale_pixels
 from geometry.sfm import SfmError, write_colmap_model
 from geometry.trajectory import absolute_trajectory_error, path_length
 from hybrid.data.sequence import Sequence
@@ -32,7 +33,7 @@ def colmap_check(
     K = np.asarray(rec.info["K_full"], float)
     H, W = frames.size
     small = colmap_frames(replace(frames, K=K), max_size)
-    sx, sy = small.width / W, small.height / H
+    sx, sy = W / small.width, H / small.height  # COLMAP's pixels -> the full frames'
     entry: dict = {"n_frames": n, "colmap_size": [small.width, small.height], "ok": False, "registered": 0}
     t0 = time.perf_counter()
     try:
@@ -75,9 +76,7 @@ def colmap_check(
         if seen:
             dropped += seen - len(z)
             total += seen
-            # back to the full frames' pixels (pixel centres at integers): x -> (x + 0.5) / s - 0.5
-            full = np.stack([(xy[:, 0] + 0.5) / sx - 0.5, (xy[:, 1] + 0.5) / sy - 0.5], 1)
-            points[int(i)] = (full, z)
+            points[int(i)] = (scale_pixels(xy, sx, sy), z)  # back to the full frames' pixels
     entry["depth_agreement_points"] = {
         "observations": total,
         "dropped_outliers": dropped,

@@ -64,9 +64,8 @@ logger = logging.getLogger(__name__)
 
 ADAPT_OVERRIDES = ("loss.pose_prior=0", "loss.pose_prior_in_photometric=false")
 MIN_FRAMES = 5  # fewer frames give too few triplets to fit a network to without overfitting them at once
-FEW_REGISTERED = (
-    0.5  # below this fraction of registered frames the report warns that the SfM targets are partial
-)
+# below this fraction of registered frames the report warns that the SfM targets are partial
+FEW_REGISTERED = 0.5
 
 
 @dataclass
@@ -200,8 +199,8 @@ def photometric_error(model: MultiFrameDepthModel, dataset: TripletDataset, devi
 
 
 def sfm_notes(stats: dict) -> list[str]:
-    """What the report says of the COLMAP targets (``SfmAnchor.stats``): what COLMAP found, and a warning
-    when it registered fewer than ``FEW_REGISTERED`` of the frames."""
+    """What the report says of the COLMAP targets (``SfmAnchor.stats``): first what COLMAP found, then a
+    warning when it registered fewer than ``FEW_REGISTERED`` of the frames."""
     registered, frames = stats["registered"], stats["frames"]
     notes = [
         f"COLMAP registered {registered} of {frames} frames ({stats['points']} points): "
@@ -238,9 +237,10 @@ def _with_sfm_anchor(
     finally:
         shutil.rmtree(work_dir, ignore_errors=True)
     stats = {**anchor.stats, "seconds": time.perf_counter() - t0}
-    notes.extend(sfm_notes(stats))
-    if stats["registered"] < FEW_REGISTERED * stats["frames"]:
-        logger.warning(notes[-1])
+    found, *warnings = sfm_notes(stats)
+    for warning in warnings:
+        logger.warning(warning)
+    notes += [found, *warnings]
     dataset.attach_sparse_anchors([anchor])
     return with_sfm, dataset, stats
 

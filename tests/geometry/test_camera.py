@@ -17,6 +17,7 @@ from geometry.camera import (
     read_tum,
     resize_intrinsics,
     scale_intrinsics,
+    scale_pixels,
     sweep_span,
     transform_points,
     write_tum,
@@ -140,3 +141,15 @@ def test_sweep_span_by_hand():
     assert 0 < sweep_span(K, forward, 10.0, 20.0, (24, 32))[0] < 5.0
     with pytest.raises(ValueError, match="3,3"):
         sweep_span(K[None], sideways, 10.0, 20.0, (24, 32))
+
+
+def test_scale_pixels_moves_points_as_the_intrinsics_move_the_principal_point():
+    K = np.array([[100.0, 0, 47.5], [0, 90.0, 31.5], [0, 0, 1]])
+    sx, sy = 0.5, 0.25
+    K2 = scale_intrinsics(K, sx, sy)
+    X = np.array([[3.0, -2.0, 20.0], [0.0, 0.0, 5.0]])
+    before = (X @ K.T)[:, :2] / X[:, 2:]
+    after = (X @ K2.T)[:, :2] / X[:, 2:]
+    np.testing.assert_allclose(scale_pixels(before, sx, sy), after)
+    np.testing.assert_allclose(scale_pixels(scale_pixels(before, sx, sy), 1 / sx, 1 / sy), before)
+    np.testing.assert_allclose(scale_pixels([0.0, 0.0], 2.0, 2.0), [0.5, 0.5])  # pixel 0 spans -0.5..0.5

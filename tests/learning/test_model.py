@@ -455,7 +455,7 @@ def test_streaming_with_two_view_cost_volume_poses_matches_with_the_classical_po
     model = MultiFrameDepthModel(ModelSettings(num_bins=8, cost_volume_poses="two_view")).eval()
     stream = StreamingDepth(model, K, num_sources=1, lookup=3, mask=seq.mask)
     results = [stream.push(f) for f in frames]
-    assert [r["two_view_sources"] for r in results[:4]][0] == 0  # no source yet
+    assert results[0]["two_view_sources"] == 0  # no source yet
     t = next(i for i in range(3, 8) if results[i]["two_view_sources"] == 1)
     world = [r["world_from_camera"] for r in results]
     chained = torch.linalg.inv(world[t - 3]) @ world[t]
