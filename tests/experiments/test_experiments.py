@@ -8,6 +8,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 import torch
+from torch.utils.data import default_collate
 
 from experiments import (
     accuracy_synthetic,
@@ -22,12 +23,16 @@ from experiments import (
     readme_figure,
     real_adaptation,
     self_calibration,
+    student_oracle_poses,
     two_view_pose,
 )
+from geometry.synthetic import render_sequence
 from hybrid.checkpoint import save_checkpoint
 from hybrid.config import config_to_dict, make_config
+from hybrid.data.sequence import Sequence
 from hybrid.data.synthetic import generate_sequence
 from hybrid.models import build_student, build_teacher
+from hybrid.training import run
 
 
 @pytest.fixture(scope="module")
@@ -320,3 +325,42 @@ def test_real_adaptation(checkpoints, tmp_path, sinus_dir):
             0 < r["abs_rel"]["mean"] < 1 and 0 < r["constant_abs_rel"]["mean"] < 1 and r["ate_over_path"] >= 0
         )
     assert rows["self_anchor"]["anchor"] == "self" and rows["self_anchor"]["seconds"] > 0
+
+
+def test_student_oracle_poses_warps_with_the_truth_everywhere():
+    cfg = make_config("smoke")
+    r = render_sequence(scene="lumen", frames=6, size=(64, 64), seed=3)
+    seq = Sequence(images=r.images, K=r.K, depths=r.depths, world_from_camera=r.world_from_camera)
+    torch.manual_seed(0)
+    model = build_student(cfg)
+    with student_oracle_poses.ground_truth_poses():
+        dataset = run.build_dataset([seq], cfg)
+        batch = default_collate([dataset[i] for i in (1, 2, 3)])
+        poses = model.predict_poses(batch["images_aug"], batch["offsets"])
+        _, cv_poses, _, _ = model.cost_volume_inputs(batch, batch["images_aug"], poses)
+        photometric = model.photometric_poses(batch, {}, poses)[0]
+    # the lookup t-k is the first loss source: its true pose, not the PoseNet's
+    torch.testing.assert_close(cv_poses[:, 0], batch["pose_gt"][:, 0])
+    torch.testing.assert_close(photometric, batch["pose_gt"])
+    assert not torch.allclose(cv_poses[:, 0], poses[-1].detach(), atol=1e-3)
+    # outside the context the library is untouched
+    assert "pose_gt" not in run.build_dataset([seq], cfg)[1]
+
+
+def test_student_oracle_poses_refuses_lookups_without_truth():
+    batch = {
+        "lookup": torch.tensor([[1, 3]]),
+        "loss_sources": torch.tensor([[1, 2]]),
+        "pose_gt": torch.eye(4).expand(1, 2, 4, 4),
+        "pose_gt_valid": torch.ones(1, 2, dtype=torch.bool),
+    }
+    with pytest.raises(ValueError, match="num_lookup=1"):
+        student_oracle_poses.true_lookup_poses(batch, torch.eye(4).expand(1, 2, 4, 4))
+
+
+def test_student_oracle_poses_trains_a_student(checkpoints, tmp_path):
+    _, teacher = checkpoints
+    out = tmp_path / "oracle"
+    args = ["--preset", "smoke", "--teacher", str(teacher), "--out", str(out), "--threads", "1"]
+    student_oracle_poses.main([*args, "--set", "optim.max_steps=2", "--set", "data.synth_frames=6"])
+    assert (out / "checkpoints" / "student.pt").is_file()
