@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import logging
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -21,6 +22,8 @@ from learning.depth_net import COST_NORMALISATIONS, MATCHING_FEATURES
 from learning.losses import TERM_NAMES, LossWeights
 from learning.model import COST_VOLUME_POSES, PATCH_MODES, RANGE_SOURCES
 from learning.teacher import POSE_SOURCES, TeacherLossWeights
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "ModelConfig",
@@ -399,6 +402,13 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     if cfg.loss.consistency_mask and (cfg.loss.cross_teaching <= 0 or not cfg.model.cost_volume):
         raise ConfigError(
             f"{source}: loss.consistency_mask needs a teacher (loss.cross_teaching > 0) and a cost volume"
+        )
+    if cfg.loss.consistency_mask and cfg.loss.scale_band <= 0:
+        # Measured: with true poses such a run fell to the decoder's minimum depth (docs/multi_frame.md 3c).
+        logger.warning(
+            "%s: loss.consistency_mask with loss.scale_band=0: where the mask drops the photometric term "
+            "nothing holds the depth scale, and a run can collapse to the minimum depth",
+            source,
         )
     if cfg.model.cost_volume_poses not in COST_VOLUME_POSES:
         raise ConfigError(

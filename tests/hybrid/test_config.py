@@ -196,3 +196,13 @@ def test_bad_file(tmp_path):
     bad.write_text("[loss\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         make_config("smoke", bad)
+
+
+def test_the_consistency_mask_without_a_scale_band_is_warned_about(caplog):
+    with caplog.at_level("WARNING", logger="hybrid.config"):
+        make_config("smoke", overrides=["loss.consistency_mask=true", "loss.scale_band=0"])
+    assert "nothing holds the depth scale" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hybrid.config"):
+        make_config("smoke", overrides=["loss.consistency_mask=true"])  # the smoke preset's band is on
+    assert "depth scale" not in caplog.text
