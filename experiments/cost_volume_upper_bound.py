@@ -6,7 +6,7 @@ Both are scored on held-out rendered frames (Abs Rel, per-frame median scaling) 
 self-supervised loss can teach the student to use its cost volume at this size.
 
     python -m experiments.cost_volume_upper_bound [--steps 300] [--preset cpu] [--lookup-step 3]
-        [--set KEY=VALUE ...] [--out experiments/results/cost_volume_upper_bound.json]
+        [--set KEY=VALUE ...] [--tail 5] [--out experiments/results/cost_volume_upper_bound.json]
 """
 
 from __future__ import annotations
@@ -82,6 +82,12 @@ def held_out_abs_rel(depth_net, sequences, lookup_step: int, zero: bool) -> floa
     return float(evaluate_depth(gts, preds, max_depth=150.0)["abs_rel"]["mean"])
 
 
+def tail_mean(curve: list, n: int) -> list[float]:
+    """The mean (with its cost volume, zeroed) over the last ``n`` entries ``(step, with_cv, without)``."""
+    last = curve[-n:]
+    return [float(np.mean([c[1] for c in last])), float(np.mean([c[2] for c in last]))]
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
@@ -92,6 +98,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--held-out-sequences", type=int, default=4)
     p.add_argument("--held-out-frames", type=int, default=20)
+    p.add_argument(
+        "--tail", type=int, default=5, help="report the mean of the last N evaluations (they swing)"
+    )
     add_output_argument(p, "cost_volume_upper_bound")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -148,9 +157,11 @@ def main(argv: list[str] | None = None) -> dict:
             )
         report["variants"][variant] = {"curve": curve, "seconds": round(time.time() - t0, 1)}
     for name, v in report["variants"].items():
-        _, with_cv, without = v["curve"][-1]
+        v["tail_mean"] = tail_mean(v["curve"], args.tail)
+        with_cv, without = v["tail_mean"]
         print(
-            f"{name}: held-out Abs Rel {with_cv:.3f} with the ground-truth-pose cost volume, {without:.3f} zeroed"
+            f"{name}: held-out Abs Rel {with_cv:.3f} with the ground-truth-pose cost volume, {without:.3f} zeroed "
+            f"(mean of the last {min(args.tail, len(v['curve']))} evaluations)"
         )
     scenes = [held_out_scene(i) for i in range(args.held_out_sequences)]
     report["held_out"] = {"scenes": scenes, "frames": args.held_out_frames}

@@ -195,6 +195,10 @@ def test_cost_volume_upper_bound(tmp_path):
     for name in cost_volume_upper_bound.VARIANTS:
         curve = report["variants"][name]["curve"]
         assert [c[0] for c in curve] == [1, 2] and all(0 < a < 1 and 0 < b < 1 for _, a, b in curve)
+        # fewer evaluations than --tail: the mean of all of them
+        assert report["variants"][name]["tail_mean"] == pytest.approx(
+            [(curve[0][1] + curve[1][1]) / 2, (curve[0][2] + curve[1][2]) / 2]
+        )
     # the two variants train different networks from one initialisation
     assert (
         report["variants"]["zero_cost_volume"]["curve"] != report["variants"]["gt_pose_cost_volume"]["curve"]
