@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -14,15 +15,26 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def held_out_sequences(
-    size: tuple[int, int], frames: int, count: int = len(HELD_OUT_SEEDS)
+    size: tuple[int, int],
+    frames: int,
+    count: int = len(HELD_OUT_SEEDS),
+    only: Sequence[int] | None = None,
+    **appearance_overrides,
 ) -> list[SyntheticSequence]:
     """The first ``count`` held-out sequences (``geometry.synthetic.HELD_OUT_SEEDS``, lumen and surface
-    alternating) at ``size`` (W, H), ``frames`` frames each."""
+    alternating), or those at the indices ``only``, at ``size`` (W, H), ``frames`` frames each; keyword
+    overrides change single appearance fields of every sequence (``geometry.synthetic.Appearance``, e.g.
+    ``specular=0``)."""
     if not 1 <= count <= len(HELD_OUT_SEEDS):
         raise ValueError(f"there are {len(HELD_OUT_SEEDS)} held-out sequences, asked for {count}")
+    indices = range(count) if only is None else list(only)
+    if not indices or not all(0 <= i < len(HELD_OUT_SEEDS) for i in indices):
+        raise ValueError(f"held-out sequence indices must lie in 0..{len(HELD_OUT_SEEDS) - 1}, got {indices}")
     return [
-        render_sequence(scene=held_out_scene(i), frames=frames, size=size, seed=seed)
-        for i, seed in enumerate(HELD_OUT_SEEDS[:count])
+        render_sequence(
+            scene=held_out_scene(i), frames=frames, size=size, seed=HELD_OUT_SEEDS[i], **appearance_overrides
+        )
+        for i in indices
     ]
 
 

@@ -17,6 +17,7 @@ is the depth signal a network can learn from; this is the measurement behind the
 from __future__ import annotations
 
 import argparse
+import itertools
 
 import numpy as np
 import torch
@@ -25,8 +26,9 @@ from tqdm import tqdm
 
 from experiments.common import add_output_argument, frames_tensor, held_out_sequences
 from geometry.keypoints import select_keypoints
-from geometry.synthetic import held_out_scene
-from geometry.warp import warp_image
+from geometry.photometric import specular_mask
+from geometry.synthetic import Appearance
+from geometry.warp import near_light_gain, warp_image, warp_mask
 from hybrid.io import write_json
 from learning.losses import min_reprojection_loss
 from learning.patchmatch import patch_photometric_loss, support_pixels
@@ -52,22 +54,64 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--keypoints", type=int, default=384)
+    p.add_argument(
+        "--only", type=int, nargs="+", help="these held-out sequence indices instead of --sequences"
+    )
+    p.add_argument(
+        "--specular-threshold",
+        type=float,
+        default=0.0,
+        help="> 0 adds each loss with specular highlights left out (geometry.photometric.specular_mask at this "
+        "threshold: keypoints outside the target's, pixels and samples outside every frame's; names get _masked)",
+    )
+    p.add_argument(
+        "--light-falloff",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="near-light gain exponents of the warped sources (0: brightness constancy; loss names get _lightE)",
+    )
     add_output_argument(p, "loss_landscape")
+    p.add_argument(
+        "--appearance",
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="rendering overrides of geometry.synthetic.Appearance (e.g. specular=0 flicker=0): which image "
+        "effect moves the margins",
+    )
     args = p.parse_args(argv)
+    overrides = {}
+    for item in args.appearance:
+        key, sep, value = item.partition("=")
+        if not sep or key not in Appearance.__dataclass_fields__:
+            p.error(
+                f"--appearance takes FIELD=VALUE with a field of geometry.synthetic.Appearance, got {item!r}"
+            )
+        overrides[key] = float(value)
     torch.set_num_threads(args.threads)
     acc: dict = {}
-    sequences = held_out_sequences(tuple(args.size), args.frames, args.sequences)
-    for i, seq in enumerate(tqdm(sequences, desc="sequences")):
-        scene = held_out_scene(i)
+    sequences = held_out_sequences(tuple(args.size), args.frames, args.sequences, args.only, **overrides)
+    for seq in tqdm(sequences, desc="sequences"):
+        scene = seq.scene
         images = frames_tensor(seq.images)
         depths = torch.from_numpy(seq.depths)[:, None].float().clamp(min=1.0)
         world_from_cam = torch.from_numpy(seq.world_from_camera).double()
         K = torch.from_numpy(seq.K).float()[None]
         k_max = max(args.steps)
+        if args.specular_threshold > 0:
+            usable_frames = ~specular_mask(images, args.specular_threshold)  # every frame's, N,1,H,W
         for t in range(k_max, len(images) - k_max):  # the same targets for every step
             target = images[t : t + 1]
-            kp, kv = select_keypoints(target, args.keypoints, seed=0)
-            support = support_pixels(kp, None, 2)
+            masking = [None]
+            if args.specular_threshold > 0:
+                masking.append(usable_frames)
+            keypoints = {}
+            for usable in masking:
+                kp, kv = select_keypoints(
+                    target, args.keypoints, seed=0, mask=None if usable is None else usable[t : t + 1]
+                )
+                keypoints[usable is None] = (kp, kv, support_pixels(kp, None, 2))
             for k in args.steps:
                 idx = (t - k, t + k)
                 sources = images[list(idx)][None]
@@ -81,35 +125,76 @@ def main(argv: list[str] | None = None) -> dict:
                     pose[..., :3, 3] *= scale
                     cases.append((name, gt_depth, pose))
                 cases.append(("pose:identity", gt_depth, torch.eye(4).expand_as(src_from_tgt)))
-                for name, depth, pose in cases:
+                for (name, depth, pose), e, usable in itertools.product(cases, args.light_falloff, masking):
+                    kp, kv, support = keypoints[usable is None]
                     warped, valid = zip(*(warp_image(sources[:, j], depth, pose[:, j], K) for j in range(2)))
+                    valid = torch.stack(valid, 1)
+                    masks = {}
+                    if usable is not None:
+                        source_ok = usable[list(idx)][None]  # 1,2,1,H,W
+                        seen = [warp_mask(source_ok[:, j], depth, pose[:, j], K) for j in range(2)]
+                        valid = valid * torch.stack(seen, 1).to(valid.dtype)
+                        masks = dict(target_mask=usable[t : t + 1], source_masks=source_ok)
+                    if e > 0:
+                        warped = [w * near_light_gain(depth, pose[:, j], K, e) for j, w in enumerate(warped)]
                     pixel = min_reprojection_loss(
-                        target, torch.stack(warped, 1), torch.stack(valid, 1), identity=sources
+                        target,
+                        torch.stack(warped, 1),
+                        valid,
+                        None if usable is None else usable[t : t + 1],
+                        identity=sources,
                     )
-                    patch_support, _ = patch_photometric_loss(
-                        target, sources, depth, pose, K, kp, kv, support, projection="support"
-                    )
-                    patch_centre, _ = patch_photometric_loss(
-                        target, sources, depth, pose, K, kp, kv, support, projection="centre"
-                    )
+                    patch = {
+                        mode: patch_photometric_loss(
+                            target,
+                            sources,
+                            depth,
+                            pose,
+                            K,
+                            kp,
+                            kv,
+                            support,
+                            projection=mode,
+                            light_falloff=e,
+                            **masks,
+                        )[0]
+                        for mode in ("support", "centre")
+                    }
+                    suffix = (f"_light{e:g}" if e > 0 else "") + ("" if usable is None else "_masked")
                     for loss_name, value in (
-                        ("patch_support", patch_support),
-                        ("patch_centre", patch_centre),
+                        ("patch_support", patch["support"]),
+                        ("patch_centre", patch["centre"]),
                         ("pixel_automask", pixel),
                     ):
-                        acc.setdefault((scene, k, loss_name, name), []).append(float(value))
+                        acc.setdefault((scene, seq.seed, k, loss_name + suffix, name), []).append(
+                            float(value)
+                        )
     results: dict = {}
-    for (scene, k, loss_name, name), values in acc.items():
-        results.setdefault(scene, {}).setdefault(f"step{k}", {}).setdefault(loss_name, {})[name] = float(
-            np.mean(values)
-        )
+    per_sequence: dict = {}
+    for (scene, seed, k, loss_name, name), values in acc.items():
+        per_sequence.setdefault(f"{scene}-{seed}", {}).setdefault(f"step{k}", {}).setdefault(loss_name, {})[
+            name
+        ] = float(np.mean(values))
+        family = results.setdefault(scene, {}).setdefault(f"step{k}", {}).setdefault(loss_name, {})
+        family.setdefault(name, []).extend(values)
+    for by_step in results.values():
+        for by_loss in by_step.values():
+            for by_variant in by_loss.values():
+                for name, values in by_variant.items():
+                    by_variant[name] = float(np.mean(values))
     for scene, by_step in results.items():
         for step, by_loss in by_step.items():
             for loss_name, by_variant in by_loss.items():
                 gt = by_variant["gt"]
                 margins = "  ".join(f"{n} {v - gt:+.5f}" for n, v in by_variant.items() if n != "gt")
                 print(f"{scene:8s} {step:6s} {loss_name:15s} gt {gt:.5f}  margins: {margins}")
-    report = {"size": args.size, "frames": args.frames, "results": results}
+    report = {
+        "size": args.size,
+        "frames": args.frames,
+        "appearance": overrides,
+        "results": results,
+        "per_sequence": per_sequence,
+    }
     write_json(args.out, report)
     print(f"wrote {args.out}")
     return report

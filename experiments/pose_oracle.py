@@ -32,7 +32,7 @@ from torch import nn
 
 from experiments.common import add_output_argument, frames_tensor, held_out_sequences
 from geometry.two_view import fitted_priors
-from geometry.warp import warp_image
+from geometry.warp import near_light_gain, warp_image
 from hybrid.config import TrainConfig, make_config
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
@@ -63,6 +63,7 @@ class OracleStep(nn.Module):
         self.mode = mode
         self.smoothness = cfg.teacher.disparity_smoothness
         self.band, self.band_mm = cfg.teacher.scale_band, tuple(cfg.loss.scale_band_mm)
+        self.light_falloff = cfg.loss.light_falloff
         self.log: dict = {}
 
     def parameters_trained(self) -> list[nn.Parameter]:
@@ -95,6 +96,11 @@ class OracleStep(nn.Module):
                 warped, valid = zip(
                     *(warp_image(sources[:, v], outputs[("depth", s)], poses[:, v], K) for v in range(2))
                 )
+                if self.light_falloff > 0:
+                    warped = [
+                        w * near_light_gain(outputs[("depth", s)], poses[:, v], K, self.light_falloff)
+                        for v, w in enumerate(warped)
+                    ]
                 loss = loss + min_reprojection_loss(
                     target, torch.stack(warped, 1), torch.stack(valid, 1) * pair, identity=sources
                 )

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["ssim", "photometric_error", "edge_aware_smoothness", "gradient_features", "SSIM"]
+__all__ = ["ssim", "photometric_error", "edge_aware_smoothness", "gradient_features", "specular_mask", "SSIM"]
 
 C1 = 0.01**2
 C2 = 0.03**2
@@ -52,6 +52,23 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0
     l1 = (pred - target).abs().mean(1, keepdim=True)
     dssim = ((1 - ssim(pred, target)) / 2).clamp(0, 1).mean(1, keepdim=True)
     return alpha * dssim + (1 - alpha) * l1
+
+
+def specular_mask(images: torch.Tensor, threshold: float = 0.9, radius: int | None = None) -> torch.Tensor:
+    """Specular highlights of ``B,3,H,W`` images in [0, 1]: pixels whose every channel reaches ``threshold``
+    (a white, near-saturated glint; a saturated red channel alone is tissue), grown by ``radius`` pixels
+    (default ``max(1, round(W / 64))``: the glint's halo and the 3x3 SSIM window). A highlight sits where the
+    surface mirrors the light guide, so it moves with the camera, not with the tissue, and no depth warps it
+    onto itself. Returns ``B,1,H,W`` bool (True = highlight)."""
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be B,3,H,W, got {tuple(images.shape)}")
+    if not 0 < threshold <= 1:
+        raise ValueError(f"threshold must be in (0, 1], got {threshold}")
+    radius = max(1, round(images.shape[-1] / 64)) if radius is None else int(radius)
+    bright = (images.amin(1, keepdim=True) >= threshold).to(images.dtype)
+    if radius > 0:
+        bright = F.max_pool2d(bright, 2 * radius + 1, stride=1, padding=radius)
+    return bright > 0.5
 
 
 def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,15 @@ import torch.nn.functional as F
 
 from geometry.camera import check_intrinsics, check_poses, pixel_grid
 
-__all__ = ["pixels_to_grid", "project_to_source", "warp_image", "plane_sweep_grid", "plane_sweep_warp"]
+__all__ = [
+    "pixels_to_grid",
+    "project_to_source",
+    "near_light_gain",
+    "warp_image",
+    "warp_mask",
+    "plane_sweep_grid",
+    "plane_sweep_warp",
+]
 
 _EPS = 1e-6
 
@@ -29,6 +37,24 @@ def _in_bounds(pixels: torch.Tensor, z: torch.Tensor, height: int, width: int) -
     return (z > _EPS) & (x >= -tol) & (x <= width - 1 + tol) & (y >= -tol) & (y <= height - 1 + tol)
 
 
+def _target_and_source_points(
+    tgt_depth: torch.Tensor, src_from_tgt: torch.Tensor, K: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each target pixel's 3-D point in the target camera and in the source camera, ``B,3,HW`` each."""
+    if tgt_depth.ndim != 4 or tgt_depth.shape[1] != 1:
+        raise ValueError(f"tgt_depth must be B,1,H,W, got {tuple(tgt_depth.shape)}")
+    check_intrinsics(K)
+    check_poses(src_from_tgt)
+    B, _, H, W = tgt_depth.shape
+    K = K.to(tgt_depth.dtype)
+    T = src_from_tgt.to(tgt_depth.dtype)
+    pix = pixel_grid(H, W, device=tgt_depth.device, dtype=tgt_depth.dtype).reshape(1, H * W, 2)
+    pix_h = torch.cat([pix, torch.ones_like(pix[..., :1])], -1).transpose(1, 2)  # 1,3,HW
+    rays = torch.linalg.solve(K, pix_h.expand(B, 3, H * W))  # B,3,HW
+    pts = rays * tgt_depth.reshape(B, 1, H * W)
+    return pts, T[:, :3, :3] @ pts + T[:, :3, 3:]
+
+
 def project_to_source(
     tgt_depth: torch.Tensor, src_from_tgt: torch.Tensor, K: torch.Tensor, K_src: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,22 +63,31 @@ def project_to_source(
     Args: tgt_depth ``B,1,H,W``; src_from_tgt ``B,4,4``; K ``B,3,3`` (target; also source unless K_src).
     Returns: source pixels ``B,H,W,2`` (x, y) and source-camera depth ``B,H,W``.
     """
-    if tgt_depth.ndim != 4 or tgt_depth.shape[1] != 1:
-        raise ValueError(f"tgt_depth must be B,1,H,W, got {tuple(tgt_depth.shape)}")
-    check_intrinsics(K)
-    check_poses(src_from_tgt)
+    _, src_pts = _target_and_source_points(tgt_depth, src_from_tgt, K)
     B, _, H, W = tgt_depth.shape
-    K = K.to(tgt_depth.dtype)
-    K_src = K if K_src is None else K_src.to(tgt_depth.dtype)
-    T = src_from_tgt.to(tgt_depth.dtype)
-    pix = pixel_grid(H, W, device=tgt_depth.device, dtype=tgt_depth.dtype).reshape(1, H * W, 2)
-    pix_h = torch.cat([pix, torch.ones_like(pix[..., :1])], -1).transpose(1, 2)  # 1,3,HW
-    rays = torch.linalg.solve(K, pix_h.expand(B, 3, H * W))  # B,3,HW
-    pts = rays * tgt_depth.reshape(B, 1, H * W)
-    cam = K_src @ (T[:, :3, :3] @ pts + T[:, :3, 3:])
+    K_src = K if K_src is None else K_src
+    cam = K_src.to(tgt_depth.dtype) @ src_pts
     z = cam[:, 2]
     xy = cam[:, :2] / z.clamp(min=_EPS).unsqueeze(1)
     return xy.transpose(1, 2).reshape(B, H, W, 2), z.reshape(B, H, W)
+
+
+def near_light_gain(
+    tgt_depth: torch.Tensor, src_from_tgt: torch.Tensor, K: torch.Tensor, exponent: float
+) -> torch.Tensor:
+    """How much brighter each target pixel's surface point looks from the target than from the source under
+    a point light at each camera centre (an endoscope's light guide): ``(r_src / r_tgt)^exponent``, with r
+    the point's distance to each camera centre.
+
+    Image values fall as ``r^-2`` in linear radiance, so after a display gamma g the exponent is ``2 / g``
+    (1 for g = 2). Multiplying a source image warped to the target by this gain undoes the brightening of a
+    surface the camera moved toward. The ratio is unchanged when depth and translation scale together, so it
+    holds under the monocular scale ambiguity.
+    Args: tgt_depth ``B,1,H,W``; src_from_tgt ``B,4,4``; K ``B,3,3``. Returns ``B,1,H,W``.
+    """
+    tgt_pts, src_pts = _target_and_source_points(tgt_depth, src_from_tgt, K)
+    ratio = src_pts.norm(dim=1).clamp(min=_EPS) / tgt_pts.norm(dim=1).clamp(min=_EPS)
+    return (ratio**exponent).reshape(tgt_depth.shape)
 
 
 def warp_image(
@@ -79,6 +114,18 @@ def warp_image(
     warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
     valid = _in_bounds(pix, z, H, W).unsqueeze(1).to(src_image.dtype)
     return warped, valid
+
+
+def warp_mask(
+    src_mask: torch.Tensor, tgt_depth: torch.Tensor, src_from_tgt: torch.Tensor, K: torch.Tensor
+) -> torch.Tensor:
+    """Which target pixels a warp reads from usable source pixels only (e.g. outside its specular
+    highlights): ``src_mask`` ``B,1,H,W`` (bool or 0/1) warped as :func:`warp_image` warps the image, True
+    where every bilinear tap is usable and the sample lies inside the source. Returns ``B,1,H,W`` bool."""
+    if src_mask.ndim != 4 or src_mask.shape[1] != 1:
+        raise ValueError(f"src_mask must be B,1,H,W, got {tuple(src_mask.shape)}")
+    warped, valid = warp_image(src_mask.to(tgt_depth.dtype), tgt_depth, src_from_tgt, K, padding_mode="zeros")
+    return (warped > 0.999) & (valid > 0.5)
 
 
 def plane_sweep_grid(

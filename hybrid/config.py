@@ -100,6 +100,14 @@ class LossConfig:
     # ManyDepth's consistency mask: cross-teaching only where the cost volume is not trusted, the photometric
     # term only where it is (learning.losses.cost_volume_trust); False = the paper's dense cross-teaching
     consistency_mask: bool = False
+    # Not in the paper: the photometric terms (the student's and the teacher's) multiply each warped source by
+    # the near-light gain (r_src / r_tgt)^light_falloff (geometry.warp.near_light_gain), the brightening of a
+    # surface the camera moved toward under its own light; 2 / display gamma, 0 = off (brightness constancy).
+    light_falloff: float = 0.0
+    # Not in the paper: specular highlights (every channel at least this bright, grown a little;
+    # geometry.photometric.specular_mask) are left out of the photometric terms (student and teacher) and
+    # carry no keypoints: they move with the light, not the tissue. 0 = off.
+    specular_threshold: float = 0.0
 
 
 @dataclass
@@ -397,6 +405,16 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         for name in names:
             if not getattr(getattr(cfg, section), name) >= 0:
                 raise ConfigError(f"{source}: {section}.{name} is a loss weight and must be >= 0")
+    if not 0 <= cfg.loss.light_falloff <= 4:
+        raise ConfigError(
+            f"{source}: loss.light_falloff is an exponent of a distance ratio (2 / display gamma), "
+            f"must be in [0, 4], got {cfg.loss.light_falloff}"
+        )
+    if not 0 <= cfg.loss.specular_threshold <= 1:
+        raise ConfigError(
+            f"{source}: loss.specular_threshold is an image value in [0, 1] (0 = off), "
+            f"got {cfg.loss.specular_threshold}"
+        )
     if not any(getattr(cfg.loss, name) > 0 for name in TERM_NAMES):
         raise ConfigError(f"{source}: every student loss weight is 0: nothing to train")
     if cfg.loss.consistency_mask and (cfg.loss.cross_teaching <= 0 or not cfg.model.cost_volume):

@@ -108,6 +108,8 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             prior_pose_in_photometric=cfg.loss.pose_prior_in_photometric,
             consistency_mask=cfg.loss.consistency_mask,
             cost_volume_poses=m.cost_volume_poses,
+            light_falloff=cfg.loss.light_falloff,
+            specular_threshold=cfg.loss.specular_threshold,
         )
     )
 
@@ -123,6 +125,8 @@ def build_teacher(cfg: TrainConfig) -> AFTeacher:
         loss_weights=TeacherLossWeights(
             **{name: getattr(cfg.teacher, name) for name in TEACHER_WEIGHTS},
             scale_band_mm=tuple(cfg.loss.scale_band_mm),
+            light_falloff=cfg.loss.light_falloff,
+            specular_threshold=cfg.loss.specular_threshold,
         ),
         pose_source=cfg.teacher.pose_source,
     )

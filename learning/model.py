@@ -16,8 +16,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geometry.photometric import specular_mask
 from geometry.two_view import fitted_priors, with_translation_length
-from geometry.warp import warp_image
+from geometry.warp import near_light_gain, warp_image, warp_mask
 from learning import defaults
 from learning.appearance import AppearanceSimulator
 from learning.batch import KEYPOINT_KEYS, MODEL_KEYS, POSE_PRIOR_KEYS, SPARSE_KEYS, check_batch
@@ -99,6 +100,12 @@ class ModelSettings:
     # the photometric term does; the PoseNet's pose elsewhere. Inference does the same
     # (learning.inference.StreamingDepth).
     cost_volume_poses: str = "posenet"
+    # Not in the paper: each warped source times the near-light gain (r_src / r_tgt)^light_falloff
+    # (geometry.warp.near_light_gain), for a camera that carries its light; 0 = brightness constancy.
+    light_falloff: float = 0.0
+    # Not in the paper: specular highlights of every frame (geometry.photometric.specular_mask at this
+    # threshold) are left out of the photometric term, as the field of view's outside is; 0 = off.
+    specular_threshold: float = 0.0
 
     def __post_init__(self) -> None:
         if self.cost_volume_poses not in COST_VOLUME_POSES:
@@ -306,6 +313,12 @@ class MultiFrameDepthModel(nn.Module):
                 in_region = _at_keypoints(region, batch["keypoints_xy"])
         target = images[:, 0]
         sources = images[:, batch["loss_sources"][0]]  # B,S,3,H,W
+        frame_masks = {}
+        if self.settings.specular_threshold > 0:
+            usable = ~specular_mask(images.flatten(0, 1), self.settings.specular_threshold)
+            usable = usable.view(*images.shape[:2], *usable.shape[1:])  # B,F,1,H,W
+            frame_masks = dict(target_mask=usable[:, 0], source_masks=usable[:, batch["loss_sources"][0]])
+            loss_mask = (mask if loss_mask is None else loss_mask) * usable[:, 0].to(mask.dtype)
         if src_from_tgt is None:
             src_from_tgt = self.photometric_poses(batch, outputs, poses)[0]
         scales = self.depth_net.scales
@@ -315,6 +328,7 @@ class MultiFrameDepthModel(nn.Module):
             support = self.patchmatch(outputs["penultimate"], batch["keypoints_xy"])
         losses = []
         identity_kp = None  # the unwarped sources' patch error does not depend on depth: once for all scales
+        light = self.settings.light_falloff
         for s in scales:
             depth = outputs[("depth", s)]
             if mode == "pixel":
@@ -324,11 +338,22 @@ class MultiFrameDepthModel(nn.Module):
                         for j in range(sources.shape[1])
                     )
                 )
+                if light > 0:
+                    warped = [
+                        w * near_light_gain(depth, src_from_tgt[:, j], K, light) for j, w in enumerate(warped)
+                    ]
+                valid = torch.stack(valid, 1)
+                if frame_masks:  # samples that read a source's highlight do not count
+                    seen = [
+                        warp_mask(frame_masks["source_masks"][:, j], depth, src_from_tgt[:, j], K)
+                        for j in range(sources.shape[1])
+                    ]
+                    valid = valid * torch.stack(seen, 1).to(valid.dtype)
                 losses.append(
                     min_reprojection_loss(
                         target,
                         torch.stack(warped, 1),
-                        torch.stack(valid, 1),
+                        valid,
                         mask if loss_mask is None else loss_mask,
                         identity=sources,
                     )
@@ -348,6 +373,8 @@ class MultiFrameDepthModel(nn.Module):
                 image_mask=mask,
                 projection=projection,
                 return_counted=True,
+                light_falloff=light,
+                **frame_masks,
             )
             if identity_kp is None:
                 # Monodepth2's auto-mask, per keypoint: keypoints that the unwarped sources (identity pose)
@@ -357,7 +384,15 @@ class MultiFrameDepthModel(nn.Module):
                 )
                 with torch.no_grad():
                     _, identity_kp = patch_photometric_loss(
-                        target, sources, depth, eye, K, *kp, image_mask=mask, projection=projection
+                        target,
+                        sources,
+                        depth,
+                        eye,
+                        K,
+                        *kp,
+                        image_mask=mask,
+                        projection=projection,
+                        **frame_masks,
                     )
             # keypoints that no source sees count nowhere (not as zero errors)
             keep = counted & (per_kp < identity_kp)

@@ -185,6 +185,9 @@ def patch_photometric_loss(
     image_mask: torch.Tensor | None = None,
     projection: str = "centre",
     return_counted: bool = False,
+    light_falloff: float = 0.0,
+    target_mask: torch.Tensor | None = None,
+    source_masks: torch.Tensor | None = None,
 ):
     """Learnable patch-based photometric loss (paper Eq. 6-8), minimum over the sources per keypoint.
 
@@ -194,6 +197,12 @@ def patch_photometric_loss(
         ``B,N`` bool (padding entries False); support_xy ``B,N,9,2`` from :func:`support_pixels` (centre
         first); image_mask ``B,1,H,W`` (1 inside a circular field of view; the same optics for all frames).
         projection: "centre" (the paper, see the module docstring) or "support" (P2Net).
+        light_falloff: > 0 multiplies each source sample by the near-light gain ``(r_src / r_tgt)^light_falloff``
+        of its 3-D point (:func:`geometry.warp.near_light_gain`; the element's gain for its whole SSIM window).
+        target_mask ``B,1,H,W``, source_masks ``B,S,1,H,W``: usable pixels of each frame besides
+        ``image_mask`` (e.g. outside specular highlights, :func:`geometry.photometric.specular_mask`), tested
+        as ``image_mask`` is: a keypoint needs its support inside the target's, a source all 9 projections
+        inside its own.
     A source counts for a keypoint only if all 9 projections lie in front of it and inside its image (and
     mask: bilinear mask value > 0.999, so no sample mixes in border pixels); a keypoint counts if it is valid,
     its 9 support pixels lie inside the mask, and at least one source counts. Support pixels beyond the
@@ -252,6 +261,11 @@ def patch_photometric_loss(
     cam = K.unsqueeze(1) @ (T[:, :, :3, :3] @ points.unsqueeze(1) + T[:, :, :3, 3:])  # B,S,3,M
     z = cam[:, :, 2]
     xy = (cam[:, :, :2] / z.clamp(min=_EPS).unsqueeze(2)).transpose(2, 3)  # B,S,M,2
+    gain = None
+    if light_falloff > 0:  # the source camera's light on the point, against the target's: B,S,1,N,9
+        src_pts = T[:, :, :3, :3] @ points.unsqueeze(1) + T[:, :, :3, 3:]
+        ratio = src_pts.norm(dim=2).clamp(min=_EPS) / points.norm(dim=1).clamp(min=_EPS).unsqueeze(1)
+        gain = (ratio**light_falloff).reshape(B, S, 1, N, 9)
     in_view = (
         (z > _EPS) & (xy[..., 0] >= 0) & (xy[..., 0] <= W - 1) & (xy[..., 1] >= 0) & (xy[..., 1] <= H - 1)
     )
@@ -260,6 +274,8 @@ def patch_photometric_loss(
     xy = xy.reshape(B * S, N, 9, 2)
     source_samples = _sample_points(sources.reshape(B * S, 3, H, W).to(dtype), xy)  # B*S,3,N,9
     source_samples = source_samples.reshape(B, S, 3, N, 9)
+    if gain is not None:
+        source_samples = source_samples * gain
     in_view = in_view.reshape(B, S, N, 9)
     target_ok = keypoints_valid
     if image_mask is not None:
@@ -267,6 +283,15 @@ def patch_photometric_loss(
         src_mask = _sample_points(mask.repeat_interleave(S, 0), xy).reshape(B, S, N, 9)
         in_view = in_view & (src_mask > 0.999)
         target_ok = target_ok & (_sample_points(mask, support_xy)[:, 0] > 0.999).all(-1)
+    if target_mask is not None:
+        if target_mask.shape != (B, 1, H, W):
+            raise ValueError(f"target_mask must be {B},1,{H},{W}, got {tuple(target_mask.shape)}")
+        target_ok = target_ok & (_sample_points(target_mask.to(dtype), support_xy)[:, 0] > 0.999).all(-1)
+    if source_masks is not None:
+        if source_masks.shape != (B, S, 1, H, W):
+            raise ValueError(f"source_masks must be {B},{S},1,{H},{W}, got {tuple(source_masks.shape)}")
+        own = _sample_points(source_masks.reshape(B * S, 1, H, W).to(dtype), xy).reshape(B, S, N, 9)
+        in_view = in_view & (own > 0.999)
     source_ok = in_view.all(-1)  # B,S,N
 
     # Eq. 8 per keypoint and source.
@@ -279,6 +304,8 @@ def patch_photometric_loss(
         source_win = _sample_points(
             sources.reshape(B * S, 3, H, W).to(dtype), (xy.unsqueeze(3) + window).reshape(B * S, N, 81, 2)
         ).reshape(B, S, 3, N, 9, 9)
+        if gain is not None:
+            source_win = source_win * gain.unsqueeze(-1)
         ssim = _patch_ssim(target_win.reshape(B, 1, 3, N, 1, 9), source_win)  # B,S,3,N,9
         dssim = ((1 - ssim) / 2).clamp(0, 1).mean((2, 4))  # B,S,N
     else:

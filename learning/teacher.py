@@ -42,9 +42,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geometry.photometric import edge_aware_smoothness, photometric_error
+from geometry.photometric import edge_aware_smoothness, photometric_error, specular_mask
 from geometry.two_view import fitted_priors
-from geometry.warp import warp_image
+from geometry.warp import near_light_gain, warp_image
 from learning import defaults
 from learning.batch import POSE_PRIOR_KEYS
 from learning.depth_net import disp_to_depth, init_disparity_bias
@@ -84,6 +84,12 @@ class TeacherLossWeights:
     scale_band_mm: tuple[float, float] = (20.0, 80.0)
     # Not in AF-SfMLearner: with pose_source "two_view_drop", pull of the PoseNet toward the fitted pose.
     pose_fit: float = 1.0
+    # Not in AF-SfMLearner: the warped source times the near-light gain (geometry.warp.near_light_gain) with
+    # this exponent before the appearance-corrected target is compared with it; 0 = off.
+    light_falloff: float = 0.0
+    # Not in AF-SfMLearner: specular highlights (geometry.photometric.specular_mask at this threshold) of the
+    # target and the source are left out of the registration and the reprojection terms; 0 = off.
+    specular_threshold: float = 0.0
 
 
 def _area(image: torch.Tensor, size: torch.Size) -> torch.Tensor:
@@ -319,6 +325,11 @@ class AFTeacher(nn.Module):
             ):
                 raise ValueError(f"prior[{key!r}] must be {shape} (None = any), got {got}")
 
+    def _off_highlights(self, image: torch.Tensor) -> torch.Tensor | None:
+        """``B,1,H,W`` 1 off the image's specular highlights, 0 on them; None when the threshold is 0."""
+        threshold = self.loss_weights.specular_threshold
+        return None if threshold <= 0 else (~specular_mask(image, threshold)).to(image.dtype)
+
     @staticmethod
     def _refine(target: torch.Tensor, residual: torch.Tensor, occlusion: torch.Tensor) -> torch.Tensor:
         """Brightness-corrected target: the residual applies only where the target is unoccluded."""
@@ -331,16 +342,21 @@ class AFTeacher(nn.Module):
         V = sources.shape[1]
         registration = target.new_zeros(())
         smoothness = target.new_zeros(())
+        off_target = self._off_highlights(target)
         for v in range(V):
             source = sources[:, v]
             native, flows, occlusion = self._flow_and_occlusion(target, source, mask)
             registered = {s: warp_with_flow(source, flows[s]) for s in self.scales}
+            usable = 1.0
+            if off_target is not None:  # off the target's highlights and reading none of the source's
+                seen = warp_with_flow(self._off_highlights(source), flows[self.scales[0]]) > 0.999
+                usable = off_target * seen.to(off_target.dtype)
             with _frozen(self.appearance_net):  # the refined target is the (fixed) goal of the registration
                 residuals = self.appearance_net(registered[self.scales[0]], target)
             for s in self.scales:
                 refined = self._refine(target, residuals[s], occlusion)
                 registration = registration + _masked_mean(
-                    photometric_error(registered[s], refined), occlusion
+                    photometric_error(registered[s], refined), occlusion * usable
                 )
                 # each scale's own output is regularised at its resolution, as in AF-SfMLearner
                 smoothness = smoothness + field_smoothness(native[s], target) / (2**s)
@@ -371,8 +387,10 @@ class AFTeacher(nn.Module):
         if use_prior:  # the same depth map fixes every source's length, so fit them all at once
             keys = POSE_PRIOR_KEYS
             fitted, trusted = fitted_priors(outputs[("depth", self.scales[0])], *(prior[k] for k in keys), K)
+        off_target = self._off_highlights(target)
         for v in range(V):
             source = sources[:, v]
+            off_source = self._off_highlights(source)
             with _frozen(self.flow_net):
                 _, flows, occlusion = self._flow_and_occlusion(target, source, mask)
                 registered = warp_with_flow(source, flows[self.scales[0]])
@@ -384,7 +402,14 @@ class AFTeacher(nn.Module):
                 pair_weight = trusted[:, v].to(occlusion.dtype).view(-1, 1, 1, 1).expand_as(occlusion)
             residuals = self.appearance_net(registered, target)
             for s in self.scales:
+                usable = 1.0
+                if off_target is not None:
+                    # border padding as the image's warp: only the highlights change what counts
+                    seen = warp_image(off_source, outputs[("depth", s)], src_from_tgt, K)[0] > 0.999
+                    usable = off_target * seen.to(off_target.dtype)
                 warped, _ = warp_image(source, outputs[("depth", s)], src_from_tgt, K)
+                if w.light_falloff > 0:
+                    warped = warped * near_light_gain(outputs[("depth", s)], src_from_tgt, K, w.light_falloff)
                 residual = upsample_to(residuals[s], tuple(target.shape[-2:]))
                 refined = self._refine(target, residual, occlusion)
                 reprojection = photometric_error(warped, refined)
@@ -392,7 +417,7 @@ class AFTeacher(nn.Module):
                 # (paused camera, texture moving with it); otherwise depth collapses to infinity there.
                 automask = (reprojection < photometric_error(source, refined)).to(occlusion.dtype).detach()
                 terms["reprojection"] = terms["reprojection"] + _masked_mean(
-                    reprojection, occlusion * automask * pair_weight
+                    reprojection, occlusion * automask * pair_weight * usable
                 )
                 constraint = (refined - registered).abs().mean(1, keepdim=True)
                 terms["transform_constraint"] = terms["transform_constraint"] + _masked_mean(

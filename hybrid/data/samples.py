@@ -11,6 +11,7 @@ import torch
 from torch.utils.data import Dataset
 
 from geometry.keypoints import select_keypoints
+from geometry.photometric import specular_mask
 from geometry.two_view import prior_tensors, relative_pose
 from hybrid.data.sequence import Sequence
 from hybrid.data.sfm_anchor import SPARSE_POINTS, SfmAnchor
@@ -61,6 +62,8 @@ class TripletDataset(Dataset):
         ground_truth_poses: add ``pose_gt`` ``S,4,4`` (the true ``src_from_tgt`` of the loss sources, from the
             sequence's poses; identity and ``pose_gt_valid`` False for a sequence without poses). For oracle
             experiments only; nothing in training reads it.
+        specular_threshold: > 0 keeps keypoints off specular highlights
+            (:func:`geometry.photometric.specular_mask` at this threshold, and ``select_keypoints``' border).
         frame_step_fixed: every sample uses the largest step that fits, ``frame_step_max`` inside the
             sequence (for probes that want one known step), instead of a random one.
     """
@@ -81,6 +84,7 @@ class TripletDataset(Dataset):
         pose_prior: bool = False,
         frame_step_fixed: bool = False,
         ground_truth_poses: bool = False,
+        specular_threshold: float = 0.0,
     ):
         if frame_step_max < 1:
             raise ValueError(f"frame_step_max must be >= 1, got {frame_step_max}")
@@ -97,6 +101,7 @@ class TripletDataset(Dataset):
                 seq = seq.cropped_to_mask()  # as at inference (hybrid.reconstruction.frames.plan_frames)
             self.sequences.append(seq.resized(width, height) if seq.size != (height, width) else seq)
         self.width, self.height = width, height
+        self.specular_threshold = specular_threshold
         self.num_lookup = num_lookup
         self.static_prob, self.zero_cv_prob = static_prob, zero_cv_prob
         self.color_aug = color_aug
@@ -238,6 +243,9 @@ class TripletDataset(Dataset):
         sample["depth_gt"] = torch.from_numpy(depth)[None]
         sample["depth_gt_valid"] = sample["depth_gt"] > 0
         if self.num_keypoints:
-            kp, kv = select_keypoints(images[:1], self.num_keypoints, seed=i, mask=mask[None])
+            usable = mask[None]
+            if self.specular_threshold > 0:  # no keypoint on or next to a highlight
+                usable = usable * ~specular_mask(images[:1], self.specular_threshold)
+            kp, kv = select_keypoints(images[:1], self.num_keypoints, seed=i, mask=usable)
             sample["keypoints_xy"], sample["keypoints_valid"] = kp[0], kv[0]
         return sample

@@ -202,6 +202,7 @@ def build_dataset(sequences: list, cfg: TrainConfig) -> TripletDataset:
         seed=cfg.seed,
         frame_step_max=cfg.data.frame_step_max,
         pose_prior=cfg.loss.pose_prior > 0,
+        specular_threshold=cfg.loss.specular_threshold,
     )
 
 

@@ -227,9 +227,15 @@ def test_two_view_pose(checkpoints, tmp_path):
 
 def test_loss_landscape(tmp_path):
     args = ["--steps", "1", "--size", "64", "64", "--frames", "4", "--sequences", "1", "--keypoints", "32"]
+    args += ["--light-falloff", "0", "1", "--appearance", "specular=0", "flicker=0"]
     report = loss_landscape.main(args + ["--out", str(tmp_path / "ll.json"), "--threads", "1"])
-    margins = report["results"]["lumen"]["step1"]["pixel_automask"]
-    assert set(margins) >= {"gt", "constant", "pose:identity"}
+    losses = report["results"]["lumen"]["step1"]
+    assert set(losses["pixel_automask"]) >= {"gt", "constant", "pose:identity"}
+    assert report["appearance"] == {"specular": 0.0, "flicker": 0.0}
+    # The near-light gain changes the loss of every variant (exponent 1 against brightness constancy).
+    assert losses["pixel_automask_light1"]["gt"] != losses["pixel_automask"]["gt"]
+    with pytest.raises(SystemExit):
+        loss_landscape.main(args[:10] + ["--appearance", "glare=1", "--out", str(tmp_path / "x.json")])
 
 
 def test_param_counts():

@@ -3,7 +3,13 @@ import pytest
 import torch
 from skimage.metrics import structural_similarity
 
-from geometry.photometric import edge_aware_smoothness, gradient_features, photometric_error, ssim
+from geometry.photometric import (
+    edge_aware_smoothness,
+    gradient_features,
+    photometric_error,
+    specular_mask,
+    ssim,
+)
 
 
 def test_ssim_matches_scikit_image_away_from_border():
@@ -59,3 +65,21 @@ def test_gradient_features_ignore_a_gain_and_move_with_the_image():
     assert torch.allclose(gradient_features(0.5 * img, stride=2), f, atol=1e-5)
     shifted = gradient_features(torch.roll(img, 4, dims=-1), stride=2)
     assert torch.allclose(shifted[..., 8:-8, 10:-4], f[..., 8:-8, 8:-6], atol=1e-5)
+
+
+def test_specular_mask_finds_white_glints_grown_by_the_radius_not_saturated_red():
+    images = torch.full((2, 3, 32, 64), 0.4)
+    images[0, :, 10, 20] = 0.97  # a white glint
+    images[0, 0, 20, 40] = 1.0  # saturated red tissue
+    images[1, :, 5:7, 50:52] = torch.tensor([1.0, 0.95, 0.92])[:, None, None]  # a warm-white glint
+    mask = specular_mask(images, threshold=0.9, radius=2)
+    assert mask.shape == (2, 1, 32, 64) and mask.dtype == torch.bool
+    assert mask[0, 0, 8:13, 18:23].all() and int(mask[0].sum()) == 25  # 5x5 around the glint
+    assert not mask[0, 0, 18:23, 38:43].any()
+    assert mask[1, 0, 3:9, 48:54].all() and int(mask[1].sum()) == 36
+    assert int(specular_mask(images, threshold=0.9)[0].sum()) == 9  # default radius at 64 px: 1
+    assert not specular_mask(images, threshold=0.99).any()  # 0.92 < 0.99 in one channel
+    with pytest.raises(ValueError, match="B,3,H,W"):
+        specular_mask(images[:, :1])
+    with pytest.raises(ValueError, match="threshold"):
+        specular_mask(images, threshold=0.0)

@@ -2,7 +2,14 @@ import pytest
 import torch
 
 from geometry.camera import pose_from_axis_angle
-from geometry.warp import plane_sweep_grid, plane_sweep_warp, project_to_source, warp_image
+from geometry.warp import (
+    near_light_gain,
+    plane_sweep_grid,
+    plane_sweep_warp,
+    project_to_source,
+    warp_image,
+    warp_mask,
+)
 
 
 def _K(B=1, f=80.0, cx=31.5, cy=23.5):
@@ -98,3 +105,72 @@ def test_plane_sweep_grid_per_batch_planes_and_shape_errors():
         plane_sweep_grid(torch.ones(3, 2), T, K, 48, 64)
     with pytest.raises(ValueError, match="B,3,3"):
         warp_image(torch.rand(1, 3, 4, 4), torch.ones(1, 1, 4, 4), _translation(), torch.eye(3))
+
+
+def test_near_light_gain_hand_values_and_scale_invariance():
+    # Camera moved 4 mm toward a plane at 40 mm: the centre pixel's distance goes 40 -> 36.
+    H, W = 48, 64
+    depth = torch.full((2, 1, H, W), 40.0)
+    T = _translation(tz=-4.0, B=2)
+    gain = near_light_gain(depth, T, _K(2), exponent=1.0)
+    assert gain.shape == (2, 1, H, W)
+    assert torch.allclose(gain[:, 0, 23:25, 31:33], torch.tensor(36.0 / 40.0), atol=1e-3)
+    # Off-axis pixels: r_src / r_tgt by hand.
+    v, u = 5, 60
+    X = 40.0 * torch.linalg.inv(_K()[0]) @ torch.tensor([u, v, 1.0])
+    expected = ((X + torch.tensor([0.0, 0.0, -4.0])).norm() / X.norm()) ** 0.9
+    assert torch.allclose(near_light_gain(depth, T, _K(2), 0.9)[0, 0, v, u], expected, atol=1e-5)
+    # Depth and translation scaled together (the monocular ambiguity) leave it unchanged.
+    assert torch.allclose(
+        near_light_gain(depth * 3, _translation(tz=-12.0, B=2), _K(2), 1.0), gain, atol=1e-5
+    )
+    assert torch.allclose(
+        near_light_gain(depth, torch.eye(4).repeat(2, 1, 1), _K(2), 1.0), torch.ones_like(gain)
+    )
+
+
+def _render_lit_plane(camera_z: float, d: float, H: int, W: int, K: torch.Tensor) -> torch.Tensor:
+    """A textured plane z = d lit by a point light at a camera at (0, 0, camera_z): radiance albedo / r^2,
+    displayed with gamma 2. ``1,1,H,W``."""
+    pix = torch.stack(torch.meshgrid(torch.arange(W).float(), torch.arange(H).float(), indexing="xy"), -1)
+    rays = torch.cat([pix, torch.ones(H, W, 1)], -1) @ torch.linalg.inv(K[0]).T
+    pts = rays * (d - camera_z)
+    albedo = 0.6 + 0.3 * torch.sin(pts[..., 0] / 3.0) * torch.cos(pts[..., 1] / 4.0)
+    return (400.0 * albedo / (pts**2).sum(-1)).sqrt()[None, None]
+
+
+def test_near_light_gain_undoes_the_brightening_of_an_approached_surface():
+    H, W, d, step = 48, 64, 30.0, 3.0
+    K = _K()
+    target = _render_lit_plane(0.0, d, H, W, K)
+    source = _render_lit_plane(step, d, H, W, K)  # the camera moved 3 mm closer: everything is brighter
+    depth = torch.full((1, 1, H, W), d)
+    T = _translation(tz=-step)
+    warped, valid = warp_image(source, depth, T, K)
+    inner = valid.bool() & (torch.arange(W) > 4) & (torch.arange(W) < W - 5)
+    before = (warped - target).abs()[inner].mean()
+    after = (warped * near_light_gain(depth, T, K, exponent=1.0) - target).abs()[inner].mean()
+    assert before > 0.03  # 10% brighter
+    assert after < 0.1 * before
+
+
+def test_near_light_gain_gradcheck_small_double():
+    K = _K(1, 6.0, 2.5, 2.0).double()
+    T = pose_from_axis_angle(torch.tensor([[0.01, 0.0, 0.02]]), torch.tensor([[0.3, 0.1, -0.5]])).double()
+    depth = (torch.rand(1, 1, 4, 5, dtype=torch.float64) + 9.3).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: near_light_gain(x, T, K, 1.1), (depth,), atol=1e-6)
+
+
+def test_warp_mask_marks_the_samples_that_read_an_unusable_source_pixel():
+    # Pixels move 4 px (tx = 2 mm at 40 mm, f = 80): target column x reads source column x + 4.
+    H, W = 48, 64
+    depth = torch.full((1, 1, H, W), 40.0)
+    usable = torch.ones(1, 1, H, W, dtype=torch.bool)
+    usable[..., 30] = False  # a highlight column in the source
+    seen = warp_mask(usable, depth, _translation(2.0), _K())
+    assert seen.shape == (1, 1, H, W) and seen.dtype == torch.bool
+    assert not seen[..., 26].any() and seen[..., 25].all() and seen[..., 27].all()
+    assert not seen[..., W - 4 :].any()  # outside the source
+    # half a pixel: both bilinear taps must be usable
+    seen = warp_mask(usable, torch.full((1, 1, H, W), 40.0 / 4.5 * 4), _translation(2.0), _K())
+    assert not seen[..., 26].any() and not seen[..., 25].any() and seen[..., 24].all()

@@ -50,6 +50,8 @@ PAPER = {
         "pose_prior_in_photometric": False,
         "sparse_depth": 0.0,  # not the paper's: per-video adaptation only
         "consistency_mask": False,  # the paper's dense cross-teaching
+        "light_falloff": 0.0,  # not the paper's: brightness constancy
+        "specular_threshold": 0.0,  # not the paper's: highlights count as tissue
     },
     "data": {
         "width": 320,  # input 320x256
@@ -206,3 +208,26 @@ def test_the_consistency_mask_without_a_scale_band_is_warned_about(caplog):
     with caplog.at_level("WARNING", logger="hybrid.config"):
         make_config("smoke", overrides=["loss.consistency_mask=true"])  # the smoke preset's band is on
     assert "depth scale" not in caplog.text
+
+
+def test_specular_threshold_is_an_image_value():
+    assert make_config("smoke", overrides=["loss.specular_threshold=0.9"]).loss.specular_threshold == 0.9
+    for bad in ("-0.1", "1.5"):
+        with pytest.raises(ConfigError, match="specular_threshold"):
+            make_config("smoke", overrides=[f"loss.specular_threshold={bad}"])
+
+
+def test_light_falloff_must_be_a_plausible_exponent():
+    assert make_config("smoke", overrides=["loss.light_falloff=1.0"]).loss.light_falloff == 1.0
+    for bad in ("-0.5", "10"):
+        with pytest.raises(ConfigError, match="light_falloff"):
+            make_config("smoke", overrides=[f"loss.light_falloff={bad}"])
+
+
+def test_the_light_settings_reach_both_networks():
+    from hybrid.models import build_student, build_teacher
+
+    cfg = make_config("smoke", overrides=["loss.specular_threshold=0.9", "loss.light_falloff=1.0"])
+    student, teacher = build_student(cfg), build_teacher(cfg)
+    assert student.settings.specular_threshold == 0.9 and student.settings.light_falloff == 1.0
+    assert teacher.loss_weights.specular_threshold == 0.9 and teacher.loss_weights.light_falloff == 1.0

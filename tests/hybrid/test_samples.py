@@ -86,3 +86,16 @@ def test_a_round_view_is_cropped_for_training_as_for_inference():
     np.testing.assert_array_equal(sample["mask"][0].numpy() > 0.5, plan.net_sequence.mask)
     expected = torch.from_numpy(plan.network_image(1)).permute(2, 0, 1).float() / 255
     assert torch.allclose(sample["images"][0], expected)
+
+
+def test_keypoints_keep_off_specular_highlights():
+    r = render_sequence(scene="lumen", frames=4, size=(64, 64), seed=3)
+    images = r.images.copy()
+    images[:, 30:34, 20:24] = 255  # a glint in every frame
+    seq = Sequence(images=images, K=r.K, name="glinting")
+    near = []
+    for threshold in (0.0, 0.9):
+        ds = TripletDataset([seq], 64, 64, num_keypoints=200, specular_threshold=threshold, color_aug=False)
+        kp = ds[1]["keypoints_xy"][ds[1]["keypoints_valid"]]
+        near.append(int(((kp - torch.tensor([21.5, 31.5])).abs().amax(-1) < 4).sum()))
+    assert near[0] > 0 and near[1] == 0  # the glint's edges attract keypoints unless they are kept off

@@ -5,9 +5,11 @@ import pytest
 import torch
 
 from geometry.keypoints import select_keypoints
+from geometry.photometric import specular_mask
 from geometry.synthetic import render_sequence
 from geometry.trajectory import rotation_angle
 from geometry.two_view import relative_pose, with_translation_length
+from geometry.warp import near_light_gain, warp_image
 from learning.inference import StreamingDepth, predict_batch
 from learning.losses import LossWeights, median_align
 from learning.model import ModelSettings, MultiFrameDepthModel
@@ -371,6 +373,67 @@ def test_the_patch_mean_leaves_out_keypoints_that_no_source_sees():
     there = keep & (batch["keypoints_xy"][..., 0] >= 71.5)
     assert there.any() and there.sum() < keep.sum()
     assert float(inside.detach()) == pytest.approx(float(per[there].mean()), rel=1e-5)
+
+
+@pytest.mark.parametrize("patch", ["learnable", "pixel"])
+def test_light_falloff_lets_the_photometric_term_match_a_camera_that_carries_its_light(patch):
+    # Both sources were taken 6 mm nearer a plane at 50 mm and are brighter by the near-light gain: with the
+    # gain the true depth and pose explain the target far better than under brightness constancy.
+    torch.manual_seed(0)
+    B, H, W = 1, 64, 96
+    batch = _batch(B=B, H=H, W=W, static=(False,))
+    source = torch.nn.functional.interpolate(torch.rand(B, 3, 9, 13), size=(H, W), mode="bicubic")
+    source = source.clamp(0.05, 0.95)
+    depth = torch.full((B, 1, H, W), 50.0)
+    pose = torch.eye(4).repeat(B, 1, 1)
+    pose[:, 2, 3] = -6.0
+    warped, _ = warp_image(source, depth, pose, batch["K"])
+    target = warped * near_light_gain(depth, pose, batch["K"], 1.0)
+    batch["images"] = torch.stack([target, source, source], 1)
+    batch["keypoints_xy"], batch["keypoints_valid"] = select_keypoints(target, 64)
+    outputs = {("depth", s): depth for s in range(4)}
+    outputs["penultimate"] = torch.zeros(B, 16, H, W)
+    poses = pose[:, None].repeat(1, 2, 1, 1)
+    terms = {}
+    for light in (0.0, 1.0):
+        model = MultiFrameDepthModel(ModelSettings(num_bins=8, patch=patch, light_falloff=light)).eval()
+        terms[light] = float(model.photometric_term(batch, outputs, {}, src_from_tgt=poses))
+    assert terms[1.0] < 0.3 * terms[0.0]
+
+
+@pytest.mark.parametrize("patch", ["learnable", "pixel"])
+def test_specular_threshold_keeps_glints_out_of_the_photometric_term(patch):
+    # A plane seen from two positions, with glints that stay where the light guide mirrors (they do not
+    # move with the tissue, nor stay put): left out, the loss is what it is without glints; counted, it rises.
+    torch.manual_seed(0)
+    B, H, W = 1, 64, 96
+    batch = _batch(B=B, H=H, W=W, static=(False,))
+    source = torch.nn.functional.interpolate(torch.rand(B, 3, 9, 13), size=(H, W), mode="bicubic")
+    source = source.clamp(0.05, 0.8)
+    depth = torch.full((B, 1, H, W), 50.0)
+    pose = torch.eye(4).repeat(B, 1, 1)
+    pose[:, 0, 3] = 3.0
+    target, _ = warp_image(source, depth, pose, batch["K"])
+    glinting = [x.clone() for x in (target, source)]
+    for x, du in zip(glinting, (0, 5)):  # the tissue moves 3.6 px between the views, the glints 5
+        for v in range(8, 56, 8):
+            for u in range(8, 80, 8):
+                x[..., v : v + 2, u + du : u + du + 2] = 1.0
+    outputs = {("depth", s): depth for s in range(4)}
+    outputs["penultimate"] = torch.zeros(B, 16, H, W)
+    poses = pose[:, None].repeat(1, 2, 1, 1)
+
+    def term(images, threshold):
+        batch["images"] = torch.stack([images[0], images[1], images[1]], 1)
+        usable = ~specular_mask(images[0], threshold) if threshold > 0 else None  # as the dataset selects
+        batch["keypoints_xy"], batch["keypoints_valid"] = select_keypoints(images[0], 64, mask=usable)
+        settings = ModelSettings(num_bins=8, patch=patch, specular_threshold=threshold)
+        model = MultiFrameDepthModel(settings).eval()
+        return float(model.photometric_term(batch, outputs, {}, src_from_tgt=poses))
+
+    clean, masked, counted = term((target, source), 0.9), term(glinting, 0.9), term(glinting, 0.0)
+    assert masked == pytest.approx(clean, abs=2e-3)
+    assert counted > clean + 5e-3
 
 
 def test_consistency_mask_moves_cross_teaching_to_the_untrusted_pixels():

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from geometry.camera import inverse_se3, pose_from_axis_angle
-from geometry.warp import warp_image
+from geometry.warp import near_light_gain, warp_image
 from learning.patchmatch import (
     FIXED_PATTERN,
     LearnablePatchmatch,
@@ -351,6 +351,53 @@ def test_loss_vanishes_for_exact_warp_and_grows_with_wrong_depth(projection):
         wrong = (source.unsqueeze(1), depth * factor, *args[2:])
         loss_wrong, _ = patch_photometric_loss(target, *wrong, projection=projection)
         assert loss_wrong > 0.01
+
+
+@pytest.mark.parametrize("projection", ["centre", "support"])
+def test_light_falloff_matches_a_target_lit_from_its_own_camera(projection):
+    # The target is the source warped and scaled by the near-light gain, as a camera carrying its own light
+    # sees it: the loss with the same exponent vanishes (as without light, test above), without it it does not.
+    target, source, depth, pose, K, kp, valid = _textured_plane_scene()
+    pose = pose.clone()
+    pose[:, 2, 3] = -6.0  # the source camera 6 mm nearer the plane: its image is brighter
+    unlit_target, _ = warp_image(source, depth, pose, K)
+    target = unlit_target * near_light_gain(depth, pose, K, 1.1)
+    support = support_pixels(kp, None)
+    args = (source.unsqueeze(1), depth, pose.unsqueeze(1), K, kp, valid, support)
+    lit, _ = patch_photometric_loss(target, *args, projection=projection, light_falloff=1.1)
+    unlit, _ = patch_photometric_loss(target, *args, projection=projection)
+    # "centre" compares unwarped 3x3 windows, which the 12% change of scale leaves a little apart even
+    # without light: the gain must bring the loss back to that geometric residual.
+    geometric, _ = patch_photometric_loss(unlit_target, *args, projection=projection)
+    assert lit < (3e-4 + 1.05 * geometric if projection == "centre" else 1e-9)
+    assert unlit > 4 * lit and unlit > 0.01
+
+
+def test_frame_masks_drop_keypoints_and_sources_as_the_field_of_view_does(tiny_scene):
+    target, sources, depth, poses, K, kp, valid = tiny_scene
+    support = support_pixels(kp, None)
+    args = (target, sources, depth, poses, K, kp, valid, support)
+    _, per, counted = patch_photometric_loss(*args, return_counted=True)
+    ones = torch.ones_like(target[:, :1])
+    # all usable: nothing changes
+    _, same, same_counted = patch_photometric_loss(
+        *args, target_mask=ones, source_masks=ones[:, None].repeat(1, 2, 1, 1, 1), return_counted=True
+    )
+    assert torch.equal(same_counted, counted) and torch.allclose(same, per)
+    # a target highlight on the first keypoint of image 0 removes it, and only it
+    hole = ones.clone()
+    hole[0, 0, 4, 5] = 0
+    assert counted[0, 0]
+    _, _, c = patch_photometric_loss(*args, target_mask=hole, return_counted=True)
+    assert not c[0, 0] and torch.equal(c[1], counted[1]) and torch.equal(c[0, 1:], counted[0, 1:])
+    # an unusable source everywhere leaves the other source: the per-keypoint minimum is its error
+    src = ones[:, None].repeat(1, 2, 1, 1, 1)
+    src[:, 0] = 0
+    _, only_second, c = patch_photometric_loss(*args, source_masks=src, return_counted=True)
+    _, second = patch_photometric_loss(target, sources[:, 1:], depth, poses[:, 1:], K, kp, valid, support)
+    assert torch.allclose(only_second[c], second[c])
+    with pytest.raises(ValueError, match="source_masks"):
+        patch_photometric_loss(*args, source_masks=ones)
 
 
 def test_centre_reading_supervises_support_depths():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -210,6 +211,50 @@ def test_image_mask_removes_pixels_from_the_masked_terms(teacher):
         assert none[name] == 0.0
     assert none["disparity_smoothness"] == pytest.approx(full["disparity_smoothness"])
     assert flow_none["registration"] == 0.0
+
+
+def test_light_falloff_changes_only_the_depth_stage_reprojection(teacher):
+    teacher.eval()
+    B, H, W = 1, 64, 64
+    target, source = _shifted_pair(B, H, W, shift=2)
+    K = _intrinsics(B, H, W)
+    weights = teacher.loss_weights
+    logs = {}
+    try:
+        for light in (0.0, 1.0):
+            teacher.loss_weights = dataclasses.replace(weights, light_falloff=light)
+            with torch.no_grad():
+                logs[light] = teacher.teacher_losses(target, source.unsqueeze(1), [1], K, "depth")[1]
+    finally:
+        teacher.loss_weights = weights
+    assert logs[1.0]["reprojection"] != pytest.approx(logs[0.0]["reprojection"], rel=1e-4)
+    for name in ("transform_constraint", "disparity_smoothness"):
+        assert logs[1.0][name] == pytest.approx(logs[0.0][name])
+
+
+def test_specular_threshold_changes_the_teacher_only_where_there_are_glints(teacher):
+    teacher.eval()
+    B, H, W = 1, 64, 64
+    target, source = _shifted_pair(B, H, W, shift=2)  # values <= 0.9: no glint
+    K = _intrinsics(B, H, W)
+    glinting = [x.clone() for x in (target, source)]
+    for x, du in zip(glinting, (0, 5)):
+        x[..., 20:23, 30 + du : 33 + du] = 1.0
+    weights = teacher.loss_weights
+    logs = {}
+    try:
+        for threshold in (0.0, 0.9):
+            teacher.loss_weights = dataclasses.replace(weights, specular_threshold=threshold)
+            for name, (t, src) in (("clean", (target, source)), ("glints", glinting)):
+                with torch.no_grad():
+                    for stage in ("flow", "depth"):
+                        _, log = teacher.teacher_losses(t, src.unsqueeze(1), [1], K, stage)
+                        logs[threshold, name, stage] = log
+    finally:
+        teacher.loss_weights = weights
+    for stage, term in (("flow", "registration"), ("depth", "reprojection")):
+        assert logs[0.9, "clean", stage][term] == pytest.approx(logs[0.0, "clean", stage][term])
+        assert logs[0.9, "glints", stage][term] != pytest.approx(logs[0.0, "glints", stage][term], rel=1e-3)
 
 
 def test_per_sample_offsets_match_the_shared_ones(teacher):
