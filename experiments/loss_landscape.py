@@ -28,7 +28,7 @@ from experiments.common import add_output_argument, frames_tensor, held_out_sequ
 from geometry.keypoints import select_keypoints
 from geometry.photometric import specular_mask
 from geometry.synthetic import Appearance
-from geometry.warp import near_light_gain, warp_image, warp_mask
+from geometry.warp import warp_sources
 from hybrid.io import write_json
 from learning.losses import min_reprojection_loss
 from learning.patchmatch import patch_photometric_loss, support_pixels
@@ -127,19 +127,13 @@ def main(argv: list[str] | None = None) -> dict:
                 cases.append(("pose:identity", gt_depth, torch.eye(4).expand_as(src_from_tgt)))
                 for (name, depth, pose), e, usable in itertools.product(cases, args.light_falloff, masking):
                     kp, kv, support = keypoints[usable is None]
-                    warped, valid = zip(*(warp_image(sources[:, j], depth, pose[:, j], K) for j in range(2)))
-                    valid = torch.stack(valid, 1)
                     masks = {}
                     if usable is not None:
-                        source_ok = usable[list(idx)][None]  # 1,2,1,H,W
-                        seen = [warp_mask(source_ok[:, j], depth, pose[:, j], K) for j in range(2)]
-                        valid = valid * torch.stack(seen, 1).to(valid.dtype)
-                        masks = dict(target_mask=usable[t : t + 1], source_masks=source_ok)
-                    if e > 0:
-                        warped = [w * near_light_gain(depth, pose[:, j], K, e) for j, w in enumerate(warped)]
+                        masks = dict(target_mask=usable[t : t + 1], source_masks=usable[list(idx)][None])
+                    warped, valid = warp_sources(sources, depth, pose, K, e, masks.get("source_masks"))
                     pixel = min_reprojection_loss(
                         target,
-                        torch.stack(warped, 1),
+                        warped,
                         valid,
                         None if usable is None else usable[t : t + 1],
                         identity=sources,

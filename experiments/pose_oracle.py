@@ -31,8 +31,9 @@ import torch
 from torch import nn
 
 from experiments.common import add_output_argument, frames_tensor, held_out_sequences
+from geometry.photometric import specular_mask
 from geometry.two_view import fitted_priors
-from geometry.warp import near_light_gain, warp_image
+from geometry.warp import warp_sources
 from hybrid.config import TrainConfig, make_config
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
@@ -63,7 +64,7 @@ class OracleStep(nn.Module):
         self.mode = mode
         self.smoothness = cfg.teacher.disparity_smoothness
         self.band, self.band_mm = cfg.teacher.scale_band, tuple(cfg.loss.scale_band_mm)
-        self.light_falloff = cfg.loss.light_falloff
+        self.light_falloff, self.specular = cfg.loss.light_falloff, cfg.loss.specular_threshold
         self.log: dict = {}
 
     def parameters_trained(self) -> list[nn.Parameter]:
@@ -91,19 +92,18 @@ class OracleStep(nn.Module):
         else:
             poses, ok = self.source_poses(batch, depth)
             pair = ok.to(target.dtype)[:, :, None, None, None]
+            target_ok = source_ok = None
+            if self.specular > 0:  # highlights left out as the student and teacher leave them out
+                usable = ~specular_mask(images.flatten(0, 1), self.specular).view(
+                    *images.shape[:2], 1, *images.shape[-2:]
+                )
+                target_ok, source_ok = usable[:, 0].to(target.dtype), usable[:, batch["loss_sources"][0]]
             loss = target.new_zeros(())
             for s in self.net.scales:
-                warped, valid = zip(
-                    *(warp_image(sources[:, v], outputs[("depth", s)], poses[:, v], K) for v in range(2))
+                warped, valid = warp_sources(
+                    sources, outputs[("depth", s)], poses, K, self.light_falloff, source_ok
                 )
-                if self.light_falloff > 0:
-                    warped = [
-                        w * near_light_gain(outputs[("depth", s)], poses[:, v], K, self.light_falloff)
-                        for v, w in enumerate(warped)
-                    ]
-                loss = loss + min_reprojection_loss(
-                    target, torch.stack(warped, 1), torch.stack(valid, 1) * pair, identity=sources
-                )
+                loss = loss + min_reprojection_loss(target, warped, valid * pair, target_ok, identity=sources)
                 loss = loss + self.smoothness * smoothness_loss(outputs[("disp", s)], target) / 2**s
             loss = loss / len(self.net.scales)
             if self.band > 0:

@@ -17,6 +17,7 @@ __all__ = [
     "near_light_gain",
     "warp_image",
     "warp_mask",
+    "warp_sources",
     "plane_sweep_grid",
     "plane_sweep_warp",
 ]
@@ -126,6 +127,38 @@ def warp_mask(
         raise ValueError(f"src_mask must be B,1,H,W, got {tuple(src_mask.shape)}")
     warped, valid = warp_image(src_mask.to(tgt_depth.dtype), tgt_depth, src_from_tgt, K, padding_mode="zeros")
     return (warped > 0.999) & (valid > 0.5)
+
+
+def warp_sources(
+    sources: torch.Tensor,
+    tgt_depth: torch.Tensor,
+    src_from_tgt: torch.Tensor,
+    K: torch.Tensor,
+    light_falloff: float = 0.0,
+    usable: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every source warped to the target (:func:`warp_image`), as the dense photometric losses compare them.
+
+    Args: sources ``B,S,C,H,W``; tgt_depth ``B,1,H,W``; src_from_tgt ``B,S,4,4``; K ``B,3,3``; light_falloff
+    > 0: each warped source times :func:`near_light_gain` with this exponent; usable ``B,S,1,H,W``: the
+    sources' usable pixels (e.g. off specular highlights), a sample that reads another is invalid
+    (:func:`warp_mask`). Returns warped ``B,S,C,H,W`` and valid ``B,S,1,H,W`` (float 0/1).
+    """
+    if sources.ndim != 5 or src_from_tgt.shape[:2] != sources.shape[:2]:
+        raise ValueError(
+            f"sources must be B,S,C,H,W with src_from_tgt B,S,4,4, got {tuple(sources.shape)}, "
+            f"{tuple(src_from_tgt.shape)}"
+        )
+    warped, valid = [], []
+    for j in range(sources.shape[1]):
+        w, v = warp_image(sources[:, j], tgt_depth, src_from_tgt[:, j], K)
+        if light_falloff > 0:
+            w = w * near_light_gain(tgt_depth, src_from_tgt[:, j], K, light_falloff)
+        if usable is not None:
+            v = v * warp_mask(usable[:, j], tgt_depth, src_from_tgt[:, j], K).to(v.dtype)
+        warped.append(w)
+        valid.append(v)
+    return torch.stack(warped, 1), torch.stack(valid, 1)
 
 
 def plane_sweep_grid(

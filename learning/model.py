@@ -18,7 +18,7 @@ from torch import nn
 
 from geometry.photometric import specular_mask
 from geometry.two_view import fitted_priors, with_translation_length
-from geometry.warp import near_light_gain, warp_image, warp_mask
+from geometry.warp import warp_sources
 from learning import defaults
 from learning.appearance import AppearanceSimulator
 from learning.batch import KEYPOINT_KEYS, MODEL_KEYS, POSE_PRIOR_KEYS, SPARSE_KEYS, check_batch
@@ -332,27 +332,14 @@ class MultiFrameDepthModel(nn.Module):
         for s in scales:
             depth = outputs[("depth", s)]
             if mode == "pixel":
-                warped, valid = zip(
-                    *(
-                        warp_image(sources[:, j], depth, src_from_tgt[:, j], K)
-                        for j in range(sources.shape[1])
-                    )
+                # samples that read a source's highlight do not count
+                warped, valid = warp_sources(
+                    sources, depth, src_from_tgt, K, light, frame_masks.get("source_masks")
                 )
-                if light > 0:
-                    warped = [
-                        w * near_light_gain(depth, src_from_tgt[:, j], K, light) for j, w in enumerate(warped)
-                    ]
-                valid = torch.stack(valid, 1)
-                if frame_masks:  # samples that read a source's highlight do not count
-                    seen = [
-                        warp_mask(frame_masks["source_masks"][:, j], depth, src_from_tgt[:, j], K)
-                        for j in range(sources.shape[1])
-                    ]
-                    valid = valid * torch.stack(seen, 1).to(valid.dtype)
                 losses.append(
                     min_reprojection_loss(
                         target,
-                        torch.stack(warped, 1),
+                        warped,
                         valid,
                         mask if loss_mask is None else loss_mask,
                         identity=sources,

@@ -23,6 +23,7 @@ from experiments import (
     readme_figure,
     real_adaptation,
     self_calibration,
+    specular_highlights,
     student_oracle_poses,
     two_view_pose,
 )
@@ -144,6 +145,25 @@ def test_pose_oracle_every_mode(tmp_path):
         curve = report["modes"][mode]["curve"]
         assert [s for s, _ in curve] == [1, 2] and all(0 < a < 1 for _, a in curve), (mode, curve)
     assert _written(out)["steps"] == 2
+
+
+def test_pose_oracle_with_the_light_options(tmp_path):
+    args = ["gt_pose", "--preset", "smoke", "--steps", "1", "--every", "1", "--held-out-sequences", "1"]
+    args += ["--held-out-frames", "3", "--set", "data.synth_frames=6", "--threads", "1"]
+    args += ["--set", "loss.specular_threshold=0.9", "--set", "loss.light_falloff=1.0"]
+    report = pose_oracle.main([*args, "--out", str(tmp_path / "o.json")])
+    assert 0 < report["modes"]["gt_pose"]["curve"][0][1] < 1
+
+
+def test_specular_highlights_measures_renders_and_draws(tmp_path):
+    figure = tmp_path / "spec.png"
+    args = ["--size", "64x48", "--frames", "2", "--keypoints", "64", "--sinus", str(tmp_path / "none")]
+    report = specular_highlights.main(args + ["--figure", str(figure), "--out", str(tmp_path / "s.json")])
+    rows = report["sequences"]
+    assert len(rows) == 4 and not any(name.startswith("real") for name in rows)
+    for row in rows.values():
+        assert 0 <= row["highlight_share"] <= row["grown_share"] < 0.5
+    assert figure.stat().st_size > 1000
 
 
 def test_cost_volume_information(tmp_path):

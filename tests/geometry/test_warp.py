@@ -9,6 +9,7 @@ from geometry.warp import (
     project_to_source,
     warp_image,
     warp_mask,
+    warp_sources,
 )
 
 
@@ -174,3 +175,24 @@ def test_warp_mask_marks_the_samples_that_read_an_unusable_source_pixel():
     # half a pixel: both bilinear taps must be usable
     seen = warp_mask(usable, torch.full((1, 1, H, W), 40.0 / 4.5 * 4), _translation(2.0), _K())
     assert not seen[..., 26].any() and not seen[..., 25].any() and seen[..., 24].all()
+
+
+def test_warp_sources_stacks_the_single_warps_with_their_gain_and_masks():
+    torch.manual_seed(0)
+    B, S, H, W = 2, 2, 24, 32
+    sources = torch.rand(B, S, 3, H, W)
+    depth = torch.rand(B, 1, H, W) * 10 + 30
+    poses = torch.stack([_translation(1.0, tz=-2.0, B=B), _translation(-1.0, tz=1.0, B=B)], 1)
+    K = _K(B, 30.0, 15.5, 11.5)
+    usable = torch.rand(B, S, 1, H, W) > 0.1
+    warped, valid = warp_sources(sources, depth, poses, K, 1.0, usable)
+    assert warped.shape == (B, S, 3, H, W) and valid.shape == (B, S, 1, H, W)
+    for j in range(S):
+        w, v = warp_image(sources[:, j], depth, poses[:, j], K)
+        assert torch.allclose(warped[:, j], w * near_light_gain(depth, poses[:, j], K, 1.0))
+        assert torch.equal(valid[:, j].bool(), v.bool() & warp_mask(usable[:, j], depth, poses[:, j], K))
+    plain, all_valid = warp_sources(sources, depth, poses, K)
+    assert torch.allclose(plain[:, 1], warp_image(sources[:, 1], depth, poses[:, 1], K)[0])
+    assert valid.sum() < all_valid.sum()
+    with pytest.raises(ValueError, match="B,S,C,H,W"):
+        warp_sources(sources[:, 0], depth, poses, K)
