@@ -6,7 +6,8 @@ depth is set against: constant depth (the frame's median), a blurred GT (15x15 b
 contrast (median * (gt/median)^0.5 and ^1.5) and a wrong scale (x0.7, x1.4); and, with GT depth, wrong poses:
 no translation, identity, half and double translation. Losses: the patch loss with the fixed 3x3 stride-2
 pattern on DSO keypoints, min over sources, in both readings ("centre": the paper's, as trained; "support":
-P2Net's), and the per-pixel SSIM+L1 loss with Monodepth2's auto-mask. The margin ``loss(variant) - loss(gt)``
+P2Net's), the per-pixel SSIM+L1 loss with Monodepth2's auto-mask, and the single-frame illumination-decline
+loss (``learning.losses.illumination_decline_loss``: the shading under the camera's own light). The margin ``loss(variant) - loss(gt)``
 is the depth signal a network can learn from; this is the measurement behind the cpu preset's
 ``data.frame_step_max``.
 
@@ -30,7 +31,7 @@ from geometry.photometric import specular_mask
 from geometry.synthetic import Appearance
 from geometry.warp import warp_sources
 from hybrid.io import write_json
-from learning.losses import min_reprojection_loss
+from learning.losses import illumination_decline_loss, min_reprojection_loss
 from learning.patchmatch import patch_photometric_loss, support_pixels
 
 
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--keypoints", type=int, default=384)
+    p.add_argument("--gamma", type=float, default=2.2, help="display gamma of the illumination-decline loss")
     p.add_argument(
         "--only", type=int, nargs="+", help="these held-out sequence indices instead of --sequences"
     )
@@ -155,10 +157,14 @@ def main(argv: list[str] | None = None) -> dict:
                         for mode in ("support", "centre")
                     }
                     suffix = (f"_light{e:g}" if e > 0 else "") + ("" if usable is None else "_masked")
+                    # single-frame: the shading under the camera's light (sees no pose, so pose rows equal gt)
+                    lit = None if usable is None else usable[t : t + 1]
+                    illumination = illumination_decline_loss(target, depth, K, args.gamma, lit)
                     for loss_name, value in (
                         ("patch_support", patch["support"]),
                         ("patch_centre", patch["centre"]),
                         ("pixel_automask", pixel),
+                        ("illumination", illumination),
                     ):
                         acc.setdefault((scene, seq.seed, k, loss_name + suffix, name), []).append(
                             float(value)

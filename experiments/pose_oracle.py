@@ -42,7 +42,12 @@ from hybrid.io import write_json
 from hybrid.models import build_teacher
 from hybrid.training.loop import Dist, Loop
 from learning.batch import POSE_PRIOR_KEYS
-from learning.losses import min_reprojection_loss, scale_band_loss, smoothness_loss
+from learning.losses import (
+    illumination_decline_loss,
+    min_reprojection_loss,
+    scale_band_loss,
+    smoothness_loss,
+)
 
 MODES = ("supervised", "gt_pose", "two_view_gt_length", "two_view_fitted")
 
@@ -65,6 +70,7 @@ class OracleStep(nn.Module):
         self.smoothness = cfg.teacher.disparity_smoothness
         self.band, self.band_mm = cfg.teacher.scale_band, tuple(cfg.loss.scale_band_mm)
         self.light_falloff, self.specular = cfg.loss.light_falloff, cfg.loss.specular_threshold
+        self.illumination, self.gamma = cfg.teacher.illumination, cfg.loss.illumination_gamma
         self.log: dict = {}
 
     def parameters_trained(self) -> list[nn.Parameter]:
@@ -106,6 +112,9 @@ class OracleStep(nn.Module):
                 loss = loss + min_reprojection_loss(target, warped, valid * pair, target_ok, identity=sources)
                 loss = loss + self.smoothness * smoothness_loss(outputs[("disp", s)], target) / 2**s
             loss = loss / len(self.net.scales)
+            if self.illumination > 0:
+                lit = batch["mask"] if target_ok is None else batch["mask"] * target_ok
+                loss = loss + self.illumination * illumination_decline_loss(target, depth, K, self.gamma, lit)
             if self.band > 0:
                 loss = loss + self.band * scale_band_loss(depth, self.band_mm)
         self.log = {"loss": float(loss.detach())}

@@ -108,6 +108,10 @@ class LossConfig:
     # geometry.photometric.specular_mask) are left out of the photometric terms (student and teacher) and
     # carry no keypoints: they move with the light, not the tissue. 0 = off.
     specular_threshold: float = 0.0
+    # Not in the paper: the shading under the endoscope's own light as a depth cue
+    # (learning.losses.illumination_decline_loss, display gamma loss.illumination_gamma; LightDepth). 0 = off.
+    illumination: float = LossWeights.illumination
+    illumination_gamma: float = 2.2
 
 
 @dataclass
@@ -163,6 +167,8 @@ class TeacherConfig:
     # pose_fit pulls the PoseNet toward the fitted pose.
     pose_source: str = "posenet"
     pose_fit: float = TeacherLossWeights.pose_fit
+    # Not in AF-SfMLearner: the illumination-decline term of learning.losses (gamma loss.illumination_gamma).
+    illumination: float = TeacherLossWeights.illumination
 
 
 @dataclass
@@ -198,6 +204,8 @@ def _cpu() -> TrainConfig:
         cost_aggregation=7,
         cost_normalisation="standardise",
     )
+    # Not set here: loss.specular_threshold and loss/teacher.illumination (docs/multi_frame.md 3d: the
+    # shading term halves the lumen's error and the real sequence's, but exaggerates the surface family's).
     cfg.loss = LossConfig(scale_band=0.1, pose_prior=1.0, pose_prior_in_photometric=True, cross_teaching=0.5)
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(
@@ -235,6 +243,7 @@ TEACHER_WEIGHTS = (
     "disparity_smoothness",
     "scale_band",
     "pose_fit",
+    "illumination",
 )
 
 # Paper Table 3 (components) and Table 5 (patch form): the overrides of each row, on top of any preset.
@@ -409,6 +418,10 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise ConfigError(
             f"{source}: loss.light_falloff is an exponent of a distance ratio (2 / display gamma), "
             f"must be in [0, 4], got {cfg.loss.light_falloff}"
+        )
+    if not 1.0 <= cfg.loss.illumination_gamma <= 3.0:
+        raise ConfigError(
+            f"{source}: loss.illumination_gamma is a display gamma, must be in [1, 3], got {cfg.loss.illumination_gamma}"
         )
     if not 0 <= cfg.loss.specular_threshold <= 1:
         raise ConfigError(

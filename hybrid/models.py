@@ -110,6 +110,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             cost_volume_poses=m.cost_volume_poses,
             light_falloff=cfg.loss.light_falloff,
             specular_threshold=cfg.loss.specular_threshold,
+            illumination_gamma=cfg.loss.illumination_gamma,
         )
     )
 
@@ -127,6 +128,7 @@ def build_teacher(cfg: TrainConfig) -> AFTeacher:
             scale_band_mm=tuple(cfg.loss.scale_band_mm),
             light_falloff=cfg.loss.light_falloff,
             specular_threshold=cfg.loss.specular_threshold,
+            illumination_gamma=cfg.loss.illumination_gamma,
         ),
         pose_source=cfg.teacher.pose_source,
     )

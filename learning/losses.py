@@ -12,9 +12,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import kornia
 import torch
 import torch.nn.functional as F
 
+from geometry.camera import backproject
 from geometry.photometric import edge_aware_smoothness, photometric_error
 
 __all__ = [
@@ -32,6 +34,7 @@ __all__ = [
     "pose_fit_loss",
     "sparse_depth_loss",
     "min_reprojection_loss",
+    "illumination_decline_loss",
     "total_loss",
 ]
 
@@ -45,6 +48,7 @@ TERM_NAMES = (
     "scale_band",
     "pose_prior",
     "sparse_depth",
+    "illumination",
 )
 
 
@@ -68,6 +72,7 @@ class LossWeights:
     scale_band: float = 0.0
     pose_prior: float = 0.0
     sparse_depth: float = 0.0
+    illumination: float = 0.0
 
     def __post_init__(self) -> None:
         bad = {name: getattr(self, name) for name in TERM_NAMES if not getattr(self, name) >= 0}
@@ -379,6 +384,45 @@ def min_reprojection_loss(
     if image_mask is not None:
         keep = keep * _check_mask(image_mask, keep, "image_mask")
     return _masked_mean(torch.where(keep > 0, best, torch.zeros_like(best)), keep)
+
+
+def illumination_decline_loss(
+    image: torch.Tensor,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    gamma: float = 2.2,
+    mask: torch.Tensor | None = None,
+    dark_floor: float = 0.04,
+) -> torch.Tensor:
+    """How far the depth is from explaining the image's shading under the endoscope's own light.
+
+    A light at the camera centre makes linear intensity ``g * albedo * cos(theta) / r^2`` (r: distance to the
+    camera, theta: between the surface normal and the ray). So ``log I_lin + 2 log r - log cos`` is the
+    log albedo plus a per-image constant: the loss is its mean absolute deviation from the per-image median,
+    over the pixels that count (as LightDepth, Rodriguez-Puigvert et al. 2023, with a free constant instead
+    of a calibrated light). Scale-free (the constant absorbs a depth scale, the gain and the mean albedo), so
+    it adds depth contrast where the photometric terms have none: the dark, textureless far lumen.
+    ``image`` ``B,3,H,W`` display values (``I_lin = grey^gamma``); depth ``B,1,H,W``; K ``B,3,3``; mask
+    ``B,1,H,W`` (e.g. the field of view off specular highlights). Pixels darker than ``dark_floor`` (the
+    black level crushes them) or with a clipped channel do not count. Returns a scalar.
+    """
+    _check_depth("depth", depth)
+    if image.ndim != 4 or image.shape[1] != 3 or image.shape[-2:] != depth.shape[-2:]:
+        raise ValueError(
+            f"image must be B,3,H,W matching depth {tuple(depth.shape)}, got {tuple(image.shape)}"
+        )
+    grey = image.mean(1, keepdim=True)
+    ok = (grey > dark_floor) & (image.amax(1, keepdim=True) < 0.99)
+    if mask is not None:
+        ok = ok & (_check_mask(mask, depth, "mask") > 0.5)
+    points = backproject(depth, K)  # B,3,H,W
+    r = points.norm(dim=1, keepdim=True).clamp(min=_EPS)
+    normals = kornia.geometry.depth.depth_to_normals(depth, K.to(depth.dtype))
+    cos = ((normals * points).sum(1, keepdim=True) / r).abs().clamp(min=0.05)
+    residual = gamma * grey.clamp(min=dark_floor).log() + 2 * r.log() - cos.log()
+    centre = residual.detach().masked_fill(~ok, float("nan")).flatten(1).nanmedian(dim=1).values
+    gap = (residual - torch.nan_to_num(centre).view(-1, 1, 1, 1)).abs()
+    return _masked_mean(gap, ok.to(depth.dtype))
 
 
 def total_loss(

@@ -28,6 +28,7 @@ from learning.losses import (
     LossWeights,
     cost_volume_trust,
     cross_teaching_loss,
+    illumination_decline_loss,
     masked_cross_teaching_loss,
     median_align,
     min_reprojection_loss,
@@ -106,6 +107,8 @@ class ModelSettings:
     # Not in the paper: specular highlights of every frame (geometry.photometric.specular_mask at this
     # threshold) are left out of the photometric term, as the field of view's outside is; 0 = off.
     specular_threshold: float = 0.0
+    # Not in the paper: display gamma of the illumination-decline term (learning.losses).
+    illumination_gamma: float = 2.2
 
     def __post_init__(self) -> None:
         if self.cost_volume_poses not in COST_VOLUME_POSES:
@@ -451,6 +454,13 @@ class MultiFrameDepthModel(nn.Module):
             ) / len(scales)
         if weights.scale_band > 0:
             terms["scale_band"] = scale_band_loss(outputs["depth"], self.settings.scale_band_mm, mask)
+        if weights.illumination > 0:
+            target, lit = batch["images"][:, 0], mask
+            if self.settings.specular_threshold > 0:
+                lit = mask * ~specular_mask(target, self.settings.specular_threshold)
+            terms["illumination"] = illumination_decline_loss(
+                target, outputs["depth"], batch["K"], self.settings.illumination_gamma, lit
+            )
         if weights.pose_prior > 0:
             if fitted is not None:
                 terms["pose_prior"] = pose_fit_loss(self.loss_source_poses(batch, poses), fitted, trusted)

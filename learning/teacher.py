@@ -57,7 +57,7 @@ from learning.flow import (
     warp_with_flow,
 )
 from learning.layers import SkipDecoder, upsample_to
-from learning.losses import pose_fit_loss, scale_band_loss
+from learning.losses import illumination_decline_loss, pose_fit_loss, scale_band_loss
 from learning.pose_net import PoseNet
 from learning.resnet import ResNetEncoder
 
@@ -90,6 +90,10 @@ class TeacherLossWeights:
     # Not in AF-SfMLearner: specular highlights (geometry.photometric.specular_mask at this threshold) of the
     # target and the source are left out of the registration and the reprojection terms; 0 = off.
     specular_threshold: float = 0.0
+    # Not in AF-SfMLearner: weight of learning.losses.illumination_decline_loss on the finest depth (display
+    # gamma illumination_gamma); 0 = off.
+    illumination: float = 0.0
+    illumination_gamma: float = 2.2
 
 
 def _area(image: torch.Tensor, size: torch.Size) -> torch.Tensor:
@@ -440,6 +444,16 @@ class AFTeacher(nn.Module):
             + w.transform_smoothness * terms["transform_smoothness"]
             + w.disparity_smoothness * disparity_smoothness
         )
+        if w.illumination > 0:
+            off = self._off_highlights(target)
+            terms["illumination"] = illumination_decline_loss(
+                target,
+                outputs[("depth", self.scales[0])],
+                K,
+                w.illumination_gamma,
+                mask * (1 if off is None else off),
+            )
+            total = total + w.illumination * terms["illumination"]
         if w.scale_band > 0:
             terms["scale_band"] = scale_band_loss(outputs[("depth", self.scales[0])], w.scale_band_mm, mask)
             total = total + w.scale_band * terms["scale_band"]

@@ -254,6 +254,8 @@ def test_loss_landscape(tmp_path):
     assert report["appearance"] == {"specular": 0.0, "flicker": 0.0}
     # The near-light gain changes the loss of every variant (exponent 1 against brightness constancy).
     assert losses["pixel_automask_light1"]["gt"] != losses["pixel_automask"]["gt"]
+    assert losses["illumination"]["pose:identity"] == losses["illumination"]["gt"]  # it sees no pose
+    assert losses["illumination"]["pose:identity"] == losses["illumination"]["gt"]  # it sees no pose
     with pytest.raises(SystemExit):
         loss_landscape.main(args[:10] + ["--appearance", "glare=1", "--out", str(tmp_path / "x.json")])
 

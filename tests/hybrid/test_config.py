@@ -52,6 +52,8 @@ PAPER = {
         "consistency_mask": False,  # the paper's dense cross-teaching
         "light_falloff": 0.0,  # not the paper's: brightness constancy
         "specular_threshold": 0.0,  # not the paper's: highlights count as tissue
+        "illumination": 0.0,  # not the paper's: shading is no depth cue
+        "illumination_gamma": 2.2,
     },
     "data": {
         "width": 320,  # input 320x256
@@ -91,6 +93,7 @@ PAPER = {
         "scale_band": 0.0,
         "pose_source": "posenet",
         "pose_fit": 1.0,
+        "illumination": 0.0,  # not AF-SfMLearner's: off
     },
     "log_every": 50,
     "checkpoint_every": 1000,
@@ -128,6 +131,8 @@ def test_cpu_and_smoke_presets_differ_from_the_paper_only_where_said():
     m = cpu.model
     assert (m.matching, m.cost_aggregation, m.cost_normalisation) == ("gradients", 7, "standardise")
     assert m.matching_stride == 4 and not cpu.loss.consistency_mask and m.range_source == "student"
+    # docs/multi_frame.md 3d: options, measured, not in the preset
+    assert cpu.loss.specular_threshold == cpu.loss.illumination == cpu.teacher.illumination == 0.0
 
 
 @pytest.mark.parametrize("row", sorted(ABLATIONS))
@@ -215,6 +220,18 @@ def test_specular_threshold_is_an_image_value():
     for bad in ("-0.1", "1.5"):
         with pytest.raises(ConfigError, match="specular_threshold"):
             make_config("smoke", overrides=[f"loss.specular_threshold={bad}"])
+
+
+def test_the_illumination_term_needs_a_weight_and_a_display_gamma():
+    cfg = make_config("smoke", overrides=["loss.illumination=0.05", "teacher.illumination=0.05"])
+    assert cfg.loss.illumination == cfg.teacher.illumination == 0.05 and cfg.loss.illumination_gamma == 2.2
+    for key, bad in (
+        ("loss.illumination_gamma", "0.5"),
+        ("loss.illumination", "-1"),
+        ("teacher.illumination", "-1"),
+    ):
+        with pytest.raises(ConfigError, match="illumination"):
+            make_config("smoke", overrides=[f"{key}={bad}"])
 
 
 def test_light_falloff_must_be_a_plausible_exponent():

@@ -9,6 +9,7 @@ from learning.losses import (
     LossWeights,
     cost_volume_trust,
     cross_teaching_loss,
+    illumination_decline_loss,
     masked_cross_teaching_loss,
     median_align,
     min_reprojection_loss,
@@ -237,7 +238,9 @@ def test_switched_off_terms_contribute_nothing_and_need_not_be_present():
     patch_only = LossWeights(cross_teaching=0, self_teaching=0, smoothness=0)
     assert total_loss({"patch": torch.tensor(2.0)}, patch_only)[0].item() == 2.0
     assert patch_only.enabled_terms() == ("patch",)
-    assert LossWeights(pose_prior=1, scale_band=1, sparse_depth=1).enabled_terms() == TERM_NAMES
+    assert (
+        LossWeights(pose_prior=1, scale_band=1, sparse_depth=1, illumination=1).enabled_terms() == TERM_NAMES
+    )
     with pytest.raises(ValueError, match="nothing to train"):
         total_loss({}, LossWeights(*(0.0,) * 6))
     with pytest.raises(ValueError, match=">= 0"):
@@ -387,3 +390,54 @@ def test_sparse_depth_gradient_pulls_only_the_sampled_pixels_toward_the_referenc
         lambda d: sparse_depth_loss(d, xy + 0.3, ref, torch.ones(1, 5, dtype=torch.bool)),
         (depth.detach().clone().requires_grad_(True),),
     )
+
+
+def _lit_tilted_plane(H=48, W=64, f=50.0, gamma=2.2):
+    """A tilted Lambertian plane under a light at the camera centre, displayed with ``gamma``: image and
+    its true depth (``1,3,H,W``, ``1,1,H,W``) and K."""
+    K = torch.tensor([[[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]]])
+    v, u = torch.meshgrid(torch.arange(H).float(), torch.arange(W).float(), indexing="ij")
+    rays = torch.stack([(u - K[0, 0, 2]) / f, (v - K[0, 1, 2]) / f, torch.ones_like(u)])  # z = 1
+    normal = torch.tensor([0.4, 0.25, -1.0])
+    normal = normal / normal.norm()
+    t = -30.0 / (normal[:, None, None] * rays).sum(0)  # the plane n.X = -30 (mm)
+    points = rays * t
+    r = points.norm(dim=0)
+    cos = (-(normal[:, None, None] * points).sum(0) / r).abs()
+    radiance = 400.0 * 0.6 * cos / r**2
+    image = (radiance.clamp(max=0.98**gamma) ** (1 / gamma)).expand(3, H, W)[None]
+    return image, points[2][None, None], K
+
+
+def test_illumination_decline_prefers_the_depth_that_explains_the_shading():
+    image, depth, K = _lit_tilted_plane()
+    assert 0.1 < image.min() and image.max() < 0.99  # every pixel counts
+    at_truth = illumination_decline_loss(image, depth, K, gamma=2.2)
+    assert at_truth < 0.01
+    # free of the scale (the gain and the albedo absorb it) ...
+    assert illumination_decline_loss(image, 3 * depth, K, gamma=2.2) == pytest.approx(
+        float(at_truth), abs=1e-4
+    )
+    # ... but not of the depth's contrast
+    med = depth.median()
+    for contrast in (0.5, 1.5):
+        wrong = med * (depth / med) ** contrast
+        assert illumination_decline_loss(image, wrong, K, gamma=2.2) > at_truth + 0.02
+    assert (
+        illumination_decline_loss(image, torch.full_like(depth, float(med)), K, gamma=2.2) > at_truth + 0.05
+    )
+
+
+def test_illumination_decline_counts_only_lit_unclipped_pixels_and_reaches_the_depth():
+    image, depth, K = _lit_tilted_plane()
+    mask = torch.zeros_like(depth)
+    assert float(illumination_decline_loss(image, depth * 0.5 + 10, K, mask=mask)) == 0.0
+    dark = image.clone()
+    dark[..., :, : image.shape[-1] // 2] = 0.01  # below the dark floor: not counted, not wrong
+    left_out = illumination_decline_loss(dark, depth, K, gamma=2.2)
+    assert left_out < 0.01
+    d = depth.clone().requires_grad_()
+    illumination_decline_loss(image, d * (1 + 0.1 * torch.rand_like(d)), K).backward()
+    assert d.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="image must be B,3,H,W"):
+        illumination_decline_loss(image[:, :1], depth, K)

@@ -11,7 +11,7 @@ from geometry.trajectory import rotation_angle
 from geometry.two_view import relative_pose, with_translation_length
 from geometry.warp import near_light_gain, warp_image
 from learning.inference import StreamingDepth, predict_batch
-from learning.losses import LossWeights, median_align
+from learning.losses import LossWeights, illumination_decline_loss, median_align
 from learning.model import ModelSettings, MultiFrameDepthModel
 from learning.patchmatch import patch_photometric_loss
 
@@ -434,6 +434,23 @@ def test_specular_threshold_keeps_glints_out_of_the_photometric_term(patch):
     clean, masked, counted = term((target, source), 0.9), term(glinting, 0.9), term(glinting, 0.0)
     assert masked == pytest.approx(clean, abs=2e-3)
     assert counted > clean + 5e-3
+
+
+def test_the_illumination_term_scores_the_finest_depth_off_the_highlights():
+    model = MultiFrameDepthModel(ModelSettings(num_bins=8, specular_threshold=0.9)).train()
+    batch = _batch()
+    batch["images"][:, 0, :, 10:14, 20:24] = 1.0  # a glint on each target
+    weights = LossWeights(illumination=0.05, **NO_TEACHING)
+    torch.manual_seed(0)
+    _, log, outputs = model.training_losses(batch, teacher=None, weights=weights)
+    target = batch["images"][:, 0]
+    lit = batch["mask"] * ~specular_mask(target, 0.9)
+    expected = illumination_decline_loss(target, outputs["depth"].detach(), batch["K"], 2.2, lit)
+    assert log["illumination"] == pytest.approx(float(expected), rel=1e-5)
+    assert log["illumination"] != pytest.approx(
+        float(illumination_decline_loss(target, outputs["depth"].detach(), batch["K"], 2.2, batch["mask"])),
+        rel=1e-4,
+    )
 
 
 def test_consistency_mask_moves_cross_teaching_to_the_untrusted_pixels():

@@ -18,6 +18,7 @@ from learning.flow import (
     flow_occlusion_mask,
     warp_with_flow,
 )
+from learning.losses import illumination_decline_loss
 from learning.teacher import AFTeacher, TeacherLossWeights
 
 torch.set_num_threads(1)
@@ -213,20 +214,26 @@ def test_image_mask_removes_pixels_from_the_masked_terms(teacher):
     assert flow_none["registration"] == 0.0
 
 
+def _losses_with(teacher: AFTeacher, target, sources, K, stage, **weights) -> tuple[torch.Tensor, dict]:
+    """The teacher's stage losses (no grad) with some loss weights changed for the call."""
+    saved = teacher.loss_weights
+    teacher.loss_weights = dataclasses.replace(saved, **weights)
+    try:
+        with torch.no_grad():
+            return teacher.teacher_losses(target, sources, [1], K, stage)
+    finally:
+        teacher.loss_weights = saved
+
+
 def test_light_falloff_changes_only_the_depth_stage_reprojection(teacher):
     teacher.eval()
     B, H, W = 1, 64, 64
     target, source = _shifted_pair(B, H, W, shift=2)
     K = _intrinsics(B, H, W)
-    weights = teacher.loss_weights
-    logs = {}
-    try:
-        for light in (0.0, 1.0):
-            teacher.loss_weights = dataclasses.replace(weights, light_falloff=light)
-            with torch.no_grad():
-                logs[light] = teacher.teacher_losses(target, source.unsqueeze(1), [1], K, "depth")[1]
-    finally:
-        teacher.loss_weights = weights
+    logs = {
+        light: _losses_with(teacher, target, source.unsqueeze(1), K, "depth", light_falloff=light)[1]
+        for light in (0.0, 1.0)
+    }
     assert logs[1.0]["reprojection"] != pytest.approx(logs[0.0]["reprojection"], rel=1e-4)
     for name in ("transform_constraint", "disparity_smoothness"):
         assert logs[1.0][name] == pytest.approx(logs[0.0][name])
@@ -240,21 +247,31 @@ def test_specular_threshold_changes_the_teacher_only_where_there_are_glints(teac
     glinting = [x.clone() for x in (target, source)]
     for x, du in zip(glinting, (0, 5)):
         x[..., 20:23, 30 + du : 33 + du] = 1.0
-    weights = teacher.loss_weights
-    logs = {}
-    try:
-        for threshold in (0.0, 0.9):
-            teacher.loss_weights = dataclasses.replace(weights, specular_threshold=threshold)
-            for name, (t, src) in (("clean", (target, source)), ("glints", glinting)):
-                with torch.no_grad():
-                    for stage in ("flow", "depth"):
-                        _, log = teacher.teacher_losses(t, src.unsqueeze(1), [1], K, stage)
-                        logs[threshold, name, stage] = log
-    finally:
-        teacher.loss_weights = weights
+    logs = {
+        (threshold, name, stage): _losses_with(
+            teacher, t, src.unsqueeze(1), K, stage, specular_threshold=threshold
+        )[1]
+        for threshold in (0.0, 0.9)
+        for name, (t, src) in (("clean", (target, source)), ("glints", glinting))
+        for stage in ("flow", "depth")
+    }
     for stage, term in (("flow", "registration"), ("depth", "reprojection")):
         assert logs[0.9, "clean", stage][term] == pytest.approx(logs[0.0, "clean", stage][term])
         assert logs[0.9, "glints", stage][term] != pytest.approx(logs[0.0, "glints", stage][term], rel=1e-3)
+
+
+def test_the_illumination_term_adds_to_the_depth_stage_with_its_weight(teacher):
+    teacher.eval()
+    B, H, W = 1, 64, 64
+    target, source = _shifted_pair(B, H, W, shift=2)
+    K = _intrinsics(B, H, W)
+    total_off, off = _losses_with(teacher, target, source.unsqueeze(1), K, "depth", illumination=0.0)
+    total_on, on = _losses_with(teacher, target, source.unsqueeze(1), K, "depth", illumination=0.5)
+    with torch.no_grad():
+        depth = teacher.predict_depth(target)
+    assert "illumination" not in off and on["illumination"] > 0
+    assert on["illumination"] == pytest.approx(float(illumination_decline_loss(target, depth, K)), rel=1e-4)
+    assert float(total_on - total_off) == pytest.approx(0.5 * on["illumination"], rel=1e-4)
 
 
 def test_per_sample_offsets_match_the_shared_ones(teacher):
