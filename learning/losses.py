@@ -54,14 +54,15 @@ TERM_NAMES = (
 
 @dataclass(frozen=True)
 class LossWeights:
-    """lambda_1..lambda_4 of paper Eq. 14 and two terms that are not the paper's. A weight of 0 switches its
+    """lambda_1..lambda_4 of paper Eq. 14 and the terms that are not the paper's. A weight of 0 switches its
     term off: the model then does not compute it (cross- and self-teaching skip their forward passes).
 
     ``patch`` weighs the photometric term, whatever its form (``learning.model.ModelSettings.patch``);
     ``scale_band`` the gauge term :func:`scale_band_loss` (not in the paper); ``pose_prior`` the pull of the
     PoseNet toward classical two-view poses (:func:`pose_prior_loss` / :func:`pose_fit_loss`; not in the
     paper); ``sparse_depth`` the scale-free pull toward a structure-from-motion reconstruction's sparse depths
-    (:func:`sparse_depth_loss`; not in the paper, per-video adaptation only). The defaults are the paper's
+    (:func:`sparse_depth_loss`; not in the paper, per-video adaptation only); ``illumination`` the shading term
+    :func:`illumination_decline_loss` (not in the paper). The defaults are the paper's
     (DESIGN.md point 7).
     """
 
