@@ -7,11 +7,15 @@ contrast (median * (gt/median)^0.5 and ^1.5) and a wrong scale (x0.7, x1.4); and
 no translation, identity, half and double translation. Losses: the patch loss with the fixed 3x3 stride-2
 pattern on DSO keypoints, min over sources, in both readings ("centre": the paper's, as trained; "support":
 P2Net's), the per-pixel SSIM+L1 loss with Monodepth2's auto-mask, and the single-frame illumination-decline
-loss (``learning.losses.illumination_decline_loss``: the shading under the camera's own light). The margin ``loss(variant) - loss(gt)``
-is the depth signal a network can learn from; this is the measurement behind the cpu preset's
-``data.frame_step_max``.
+loss (``learning.losses.illumination_decline_loss``: the shading under the camera's own light). The margin
+``loss(variant) - loss(gt)`` is the depth signal a network can learn from; this is the measurement behind
+the cpu preset's ``data.frame_step_max``. ``--appearance`` renders the sequences with rendering effects
+changed (which effect misleads a loss), ``--specular-threshold`` adds each loss with specular highlights
+left out (``_masked``), ``--light-falloff`` with the near-light gain (``_lightE``); results per family and
+per sequence.
 
-    python -m experiments.loss_landscape [--steps 1 3] [--size 128 96] [--frames 20]
+    python -m experiments.loss_landscape [--steps 1 3] [--size 128 96] [--frames 20] [--only I ...]
+        [--appearance FIELD=VALUE ...] [--specular-threshold T] [--light-falloff E ...] [--gamma G]
         [--out experiments/results/loss_landscape.json]
 """
 
