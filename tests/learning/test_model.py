@@ -375,24 +375,31 @@ def test_the_patch_mean_leaves_out_keypoints_that_no_source_sees():
     assert float(inside.detach()) == pytest.approx(float(per[there].mean()), rel=1e-5)
 
 
-@pytest.mark.parametrize("patch", ["learnable", "pixel"])
-def test_light_falloff_lets_the_photometric_term_match_a_camera_that_carries_its_light(patch):
-    # Both sources were taken 6 mm nearer a plane at 50 mm and are brighter by the near-light gain: with the
-    # gain the true depth and pose explain the target far better than under brightness constancy.
+def _plane_views(translation: tuple[float, float, float], brightest: float):
+    """A smooth texture on a plane at 50 mm and the source camera's ``src_from_tgt`` translation: the
+    batch, the source ``1,3,64,96``, the depth, the pose ``1,4,4`` and the outputs of every scale."""
     torch.manual_seed(0)
     B, H, W = 1, 64, 96
     batch = _batch(B=B, H=H, W=W, static=(False,))
     source = torch.nn.functional.interpolate(torch.rand(B, 3, 9, 13), size=(H, W), mode="bicubic")
-    source = source.clamp(0.05, 0.95)
+    source = source.clamp(0.05, brightest)
     depth = torch.full((B, 1, H, W), 50.0)
     pose = torch.eye(4).repeat(B, 1, 1)
-    pose[:, 2, 3] = -6.0
+    pose[:, :3, 3] = torch.tensor(translation)
+    outputs = {("depth", s): depth for s in range(4)}
+    outputs["penultimate"] = torch.zeros(B, 16, H, W)
+    return batch, source, depth, pose, outputs
+
+
+@pytest.mark.parametrize("patch", ["learnable", "pixel"])
+def test_light_falloff_lets_the_photometric_term_match_a_camera_that_carries_its_light(patch):
+    # Both sources were taken 6 mm nearer a plane at 50 mm and are brighter by the near-light gain: with the
+    # gain the true depth and pose explain the target far better than under brightness constancy.
+    batch, source, depth, pose, outputs = _plane_views((0.0, 0.0, -6.0), brightest=0.95)
     warped, _ = warp_image(source, depth, pose, batch["K"])
     target = warped * near_light_gain(depth, pose, batch["K"], 1.0)
     batch["images"] = torch.stack([target, source, source], 1)
     batch["keypoints_xy"], batch["keypoints_valid"] = select_keypoints(target, 64)
-    outputs = {("depth", s): depth for s in range(4)}
-    outputs["penultimate"] = torch.zeros(B, 16, H, W)
     poses = pose[:, None].repeat(1, 2, 1, 1)
     terms = {}
     for light in (0.0, 1.0):
@@ -405,22 +412,13 @@ def test_light_falloff_lets_the_photometric_term_match_a_camera_that_carries_its
 def test_specular_threshold_keeps_glints_out_of_the_photometric_term(patch):
     # A plane seen from two positions, with glints that stay where the light guide mirrors (they do not
     # move with the tissue, nor stay put): left out, the loss is what it is without glints; counted, it rises.
-    torch.manual_seed(0)
-    B, H, W = 1, 64, 96
-    batch = _batch(B=B, H=H, W=W, static=(False,))
-    source = torch.nn.functional.interpolate(torch.rand(B, 3, 9, 13), size=(H, W), mode="bicubic")
-    source = source.clamp(0.05, 0.8)
-    depth = torch.full((B, 1, H, W), 50.0)
-    pose = torch.eye(4).repeat(B, 1, 1)
-    pose[:, 0, 3] = 3.0
+    batch, source, depth, pose, outputs = _plane_views((3.0, 0.0, 0.0), brightest=0.8)
     target, _ = warp_image(source, depth, pose, batch["K"])
     glinting = [x.clone() for x in (target, source)]
     for x, du in zip(glinting, (0, 5)):  # the tissue moves 3.6 px between the views, the glints 5
         for v in range(8, 56, 8):
             for u in range(8, 80, 8):
                 x[..., v : v + 2, u + du : u + du + 2] = 1.0
-    outputs = {("depth", s): depth for s in range(4)}
-    outputs["penultimate"] = torch.zeros(B, 16, H, W)
     poses = pose[:, None].repeat(1, 2, 1, 1)
 
     def term(images, threshold):
