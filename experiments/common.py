@@ -9,7 +9,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geometry.synthetic import HELD_OUT_SEEDS, SyntheticSequence, held_out_scene, render_sequence
+from geometry.synthetic import (
+    HELD_OUT_SEEDS,
+    Appearance,
+    SyntheticSequence,
+    held_out_scene,
+    render_sequence,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -47,3 +53,35 @@ def add_output_argument(parser: argparse.ArgumentParser, name: str) -> None:
     """``--out`` (default ``experiments/results/NAME.json``) and ``--threads``."""
     parser.add_argument("--out", type=Path, default=RESULTS / f"{name}.json", help="results JSON")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
+
+
+def add_appearance_argument(parser: argparse.ArgumentParser) -> None:
+    """``--appearance FIELD=VALUE ...``: rendering overrides of ``geometry.synthetic.Appearance``; read them
+    with :func:`appearance_overrides`."""
+    parser.add_argument(
+        "--appearance",
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="rendering overrides of geometry.synthetic.Appearance (e.g. specular=0 shadowing=0): which image "
+        "effect moves the result",
+    )
+
+
+def appearance_overrides(parser: argparse.ArgumentParser, items: Sequence[str]) -> dict[str, float]:
+    """``FIELD=VALUE`` strings -> keyword overrides for :func:`held_out_sequences`; a bad one is a usage
+    error of ``parser``."""
+    overrides = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = None
+        if not sep or key not in Appearance.__dataclass_fields__ or number is None:
+            parser.error(
+                f"--appearance takes FIELD=VALUE with a field of geometry.synthetic.Appearance and a number, "
+                f"got {item!r}"
+            )
+        overrides[key] = number
+    return overrides

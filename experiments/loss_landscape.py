@@ -11,11 +11,12 @@ loss (``learning.losses.illumination_decline_loss``: the shading under the camer
 ``loss(variant) - loss(gt)`` is the depth signal a network can learn from; this is the measurement behind
 the cpu preset's ``data.frame_step_max``. ``--appearance`` renders the sequences with rendering effects
 changed (which effect misleads a loss), ``--specular-threshold`` adds each loss with specular highlights
-left out (``_masked``), ``--light-falloff`` with the near-light gain (``_lightE``); results per family and
-per sequence.
+left out (``_masked``), ``--light-falloff`` with the near-light gain (``_lightE``), ``--gamma-min`` the
+illumination loss with a free gamma (``_gammaG``); results per family and per sequence.
 
     python -m experiments.loss_landscape [--steps 1 3] [--size 128 96] [--frames 20] [--only I ...]
         [--appearance FIELD=VALUE ...] [--specular-threshold T] [--light-falloff E ...] [--gamma G]
+        [--gamma-min G ...]
         [--out experiments/results/loss_landscape.json]
 """
 
@@ -29,10 +30,15 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from experiments.common import add_output_argument, frames_tensor, held_out_sequences
+from experiments.common import (
+    add_appearance_argument,
+    add_output_argument,
+    appearance_overrides,
+    frames_tensor,
+    held_out_sequences,
+)
 from geometry.keypoints import select_keypoints
 from geometry.photometric import specular_mask
-from geometry.synthetic import Appearance
 from geometry.warp import warp_sources
 from hybrid.io import write_json
 from learning.losses import illumination_decline_loss, min_reprojection_loss
@@ -77,24 +83,17 @@ def main(argv: list[str] | None = None) -> dict:
         default=[0.0],
         help="near-light gain exponents of the warped sources (0: brightness constancy; loss names get _lightE)",
     )
-    add_output_argument(p, "loss_landscape")
     p.add_argument(
-        "--appearance",
-        nargs="*",
+        "--gamma-min",
+        type=float,
+        nargs="+",
         default=[],
-        metavar="FIELD=VALUE",
-        help="rendering overrides of geometry.synthetic.Appearance (e.g. specular=0 flicker=0): which image "
-        "effect moves the margins",
+        help="adds the illumination loss with its gamma free in [G, --gamma] (names get _gammaG)",
     )
+    add_output_argument(p, "loss_landscape")
+    add_appearance_argument(p)
     args = p.parse_args(argv)
-    overrides = {}
-    for item in args.appearance:
-        key, sep, value = item.partition("=")
-        if not sep or key not in Appearance.__dataclass_fields__:
-            p.error(
-                f"--appearance takes FIELD=VALUE with a field of geometry.synthetic.Appearance, got {item!r}"
-            )
-        overrides[key] = float(value)
+    overrides = appearance_overrides(p, args.appearance)
     torch.set_num_threads(args.threads)
     acc: dict = {}
     sequences = held_out_sequences(tuple(args.size), args.frames, args.sequences, args.only, **overrides)
@@ -163,12 +162,17 @@ def main(argv: list[str] | None = None) -> dict:
                     suffix = (f"_light{e:g}" if e > 0 else "") + ("" if usable is None else "_masked")
                     # single-frame: the shading under the camera's light (sees no pose, so pose rows equal gt)
                     lit = None if usable is None else usable[t : t + 1]
-                    illumination = illumination_decline_loss(target, depth, K, args.gamma, lit)
+                    illumination = {
+                        "illumination" + (f"_gamma{g:g}" if g else ""): illumination_decline_loss(
+                            target, depth, K, args.gamma, lit, gamma_min=g
+                        )
+                        for g in [None, *args.gamma_min]
+                    }
                     for loss_name, value in (
                         ("patch_support", patch["support"]),
                         ("patch_centre", patch["centre"]),
                         ("pixel_automask", pixel),
-                        ("illumination", illumination),
+                        *illumination.items(),
                     ):
                         acc.setdefault((scene, seq.seed, k, loss_name + suffix, name), []).append(
                             float(value)

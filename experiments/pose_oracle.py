@@ -71,6 +71,7 @@ class OracleStep(nn.Module):
         self.band, self.band_mm = cfg.teacher.scale_band, tuple(cfg.loss.scale_band_mm)
         self.light_falloff, self.specular = cfg.loss.light_falloff, cfg.loss.specular_threshold
         self.illumination, self.gamma = cfg.teacher.illumination, cfg.loss.illumination_gamma
+        self.gamma_min = cfg.loss.illumination_gamma_min or None
         self.log: dict = {}
 
     def parameters_trained(self) -> list[nn.Parameter]:
@@ -114,7 +115,9 @@ class OracleStep(nn.Module):
             loss = loss / len(self.net.scales)
             if self.illumination > 0:
                 lit = batch["mask"] if target_ok is None else batch["mask"] * target_ok
-                loss = loss + self.illumination * illumination_decline_loss(target, depth, K, self.gamma, lit)
+                loss = loss + self.illumination * illumination_decline_loss(
+                    target, depth, K, self.gamma, lit, gamma_min=self.gamma_min
+                )
             if self.band > 0:
                 loss = loss + self.band * scale_band_loss(depth, self.band_mm)
         self.log = {"loss": float(loss.detach())}

@@ -112,6 +112,10 @@ class LossConfig:
     # (learning.losses.illumination_decline_loss, display gamma loss.illumination_gamma; LightDepth). 0 = off.
     illumination: float = LossWeights.illumination
     illumination_gamma: float = 2.2
+    # > 0: the term's gamma is free in [illumination_gamma_min, illumination_gamma], fitted to each image
+    # (experiments.shading_contrast: real and rendered frames need 0.85-1.95). 0 = fixed at
+    # illumination_gamma.
+    illumination_gamma_min: float = 0.0
 
 
 @dataclass
@@ -422,6 +426,12 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     if not 1.0 <= cfg.loss.illumination_gamma <= 3.0:
         raise ConfigError(
             f"{source}: loss.illumination_gamma is a display gamma, must be in [1, 3], got {cfg.loss.illumination_gamma}"
+        )
+    g_min = cfg.loss.illumination_gamma_min
+    if g_min != 0 and not 0.5 <= g_min <= cfg.loss.illumination_gamma:
+        raise ConfigError(
+            f"{source}: loss.illumination_gamma_min must be 0 (gamma fixed) or in [0.5, loss.illumination_gamma "
+            f"= {cfg.loss.illumination_gamma}], got {g_min}"
         )
     if not 0 <= cfg.loss.specular_threshold <= 1:
         raise ConfigError(

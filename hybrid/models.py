@@ -111,6 +111,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             light_falloff=cfg.loss.light_falloff,
             specular_threshold=cfg.loss.specular_threshold,
             illumination_gamma=cfg.loss.illumination_gamma,
+            illumination_gamma_min=cfg.loss.illumination_gamma_min,
         )
     )
 
@@ -129,6 +130,7 @@ def build_teacher(cfg: TrainConfig) -> AFTeacher:
             light_falloff=cfg.loss.light_falloff,
             specular_threshold=cfg.loss.specular_threshold,
             illumination_gamma=cfg.loss.illumination_gamma,
+            illumination_gamma_min=cfg.loss.illumination_gamma_min,
         ),
         pose_source=cfg.teacher.pose_source,
     )

@@ -394,6 +394,8 @@ def illumination_decline_loss(
     gamma: float = 2.2,
     mask: torch.Tensor | None = None,
     dark_floor: float = 0.04,
+    gamma_min: float | None = None,
+    gamma_steps: int = 5,
 ) -> torch.Tensor:
     """How far the depth is from explaining the image's shading under the endoscope's own light.
 
@@ -405,13 +407,27 @@ def illumination_decline_loss(
     it adds depth contrast where the photometric terms have none: the dark, textureless far lumen.
     ``image`` ``B,3,H,W`` display values (``I_lin = grey^gamma``); depth ``B,1,H,W``; K ``B,3,3``; mask
     ``B,1,H,W`` (e.g. the field of view off specular highlights). Pixels darker than ``dark_floor`` (the
-    black level crushes them) or with a clipped channel do not count. Returns a scalar.
+    black level crushes them) or with a clipped channel do not count.
+
+    ``gamma_min`` makes the gamma free in [gamma_min, gamma]: each image is scored with the one of
+    ``gamma_steps`` evenly spaced gammas that fits its depth best. The gamma sets how much depth contrast
+    the shading asks for (log depth follows ``gamma / 2`` times log intensity), and the camera's tone curve,
+    its black level, vignetting and shadows in crevices all make the image's contrast differ from the
+    geometry's; a free gamma keeps the term's pattern (where it is far) and leaves the amount, within the
+    range, to the photometric terms. Returns a scalar.
     """
     _check_depth("depth", depth)
     if image.ndim != 4 or image.shape[1] != 3 or image.shape[-2:] != depth.shape[-2:]:
         raise ValueError(
             f"image must be B,3,H,W matching depth {tuple(depth.shape)}, got {tuple(image.shape)}"
         )
+    gammas = [float(gamma)]
+    if gamma_min is not None:
+        if not 0.0 < gamma_min <= gamma or gamma_steps < 2:
+            raise ValueError(
+                f"need 0 < gamma_min <= gamma and gamma_steps >= 2, got {gamma_min}, {gamma}, {gamma_steps}"
+            )
+        gammas = torch.linspace(gamma_min, gamma, gamma_steps).tolist()
     grey = image.mean(1, keepdim=True)
     ok = (grey > dark_floor) & (image.amax(1, keepdim=True) < 0.99)
     if mask is not None:
@@ -420,10 +436,21 @@ def illumination_decline_loss(
     r = points.norm(dim=1, keepdim=True).clamp(min=_EPS)
     normals = kornia.geometry.depth.depth_to_normals(depth, K.to(depth.dtype))
     cos = ((normals * points).sum(1, keepdim=True) / r).abs().clamp(min=0.05)
-    residual = gamma * grey.clamp(min=dark_floor).log() + 2 * r.log() - cos.log()
-    centre = residual.detach().masked_fill(~ok, float("nan")).flatten(1).nanmedian(dim=1).values
-    gap = (residual - torch.nan_to_num(centre).view(-1, 1, 1, 1)).abs()
-    return _masked_mean(gap, ok.to(depth.dtype))
+    geometry_term = 2 * r.log() - cos.log()
+    log_grey = grey.clamp(min=dark_floor).log()
+    weight = ok.to(depth.dtype)
+    count = weight.flatten(1).sum(1)
+    sums = []
+    for g in gammas:
+        residual = g * log_grey + geometry_term
+        centre = residual.detach().masked_fill(~ok, float("nan")).flatten(1).nanmedian(dim=1).values
+        gap = (residual - torch.nan_to_num(centre).view(-1, 1, 1, 1)).abs()
+        sums.append((gap * weight).flatten(1).sum(1))  # B
+    per_image = torch.stack(sums)  # G,B
+    best = (per_image.detach() / count.clamp(min=1.0)).argmin(0)
+    chosen = per_image.gather(0, best[None]).squeeze(0)
+    # An all-masked batch gives 0 (with a graph), not NaN.
+    return chosen.sum() / count.sum().clamp(min=1.0)
 
 
 def total_loss(

@@ -107,8 +107,10 @@ class ModelSettings:
     # Not in the paper: specular highlights of every frame (geometry.photometric.specular_mask at this
     # threshold) are left out of the photometric term, as the field of view's outside is; 0 = off.
     specular_threshold: float = 0.0
-    # Not in the paper: display gamma of the illumination-decline term (learning.losses).
+    # Not in the paper: display gamma of the illumination-decline term (learning.losses); > 0 min: the gamma
+    # is free in [illumination_gamma_min, illumination_gamma], fitted to each image.
     illumination_gamma: float = 2.2
+    illumination_gamma_min: float = 0.0
 
     def __post_init__(self) -> None:
         if self.cost_volume_poses not in COST_VOLUME_POSES:
@@ -459,7 +461,12 @@ class MultiFrameDepthModel(nn.Module):
             if self.settings.specular_threshold > 0:
                 lit = mask * ~specular_mask(target, self.settings.specular_threshold)
             terms["illumination"] = illumination_decline_loss(
-                target, outputs["depth"], batch["K"], self.settings.illumination_gamma, lit
+                target,
+                outputs["depth"],
+                batch["K"],
+                self.settings.illumination_gamma,
+                lit,
+                gamma_min=self.settings.illumination_gamma_min or None,
             )
         if weights.pose_prior > 0:
             if fitted is not None:

@@ -91,9 +91,10 @@ class TeacherLossWeights:
     # target and the source are left out of the registration and the reprojection terms; 0 = off.
     specular_threshold: float = 0.0
     # Not in AF-SfMLearner: weight of learning.losses.illumination_decline_loss on the finest depth (display
-    # gamma illumination_gamma); 0 = off.
+    # gamma illumination_gamma, free down to illumination_gamma_min when that is > 0); 0 = off.
     illumination: float = 0.0
     illumination_gamma: float = 2.2
+    illumination_gamma_min: float = 0.0
 
 
 def _area(image: torch.Tensor, size: torch.Size) -> torch.Tensor:
@@ -452,6 +453,7 @@ class AFTeacher(nn.Module):
                 K,
                 w.illumination_gamma,
                 mask * (1 if off is None else off),
+                gamma_min=w.illumination_gamma_min or None,
             )
             total = total + w.illumination * terms["illumination"]
         if w.scale_band > 0:

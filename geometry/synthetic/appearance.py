@@ -32,6 +32,8 @@ class Appearance:
     red_balance: the white balance's gain on red relative to green and blue (set by the calibration).
     specular, shininess, sheen, wrap: the glint, its exponent, the broad wet sheen and the Lambert wrap
         (``geometry.synthetic.shading.shade``).
+    shadowing: exponent on the scene's light access (crevices and the foot of folds, which the light guide
+        a few mm off the lens reaches less): 1 as modelled, 0 no such shadows.
     """
 
     flicker: float = 0.08
@@ -50,6 +52,7 @@ class Appearance:
     sharpen: float = 0.0
     motion_blur: float = 0.0
     red_balance: float = 1.0
+    shadowing: float = 1.0
 
 
 #: Per-family ranges (uniform) of the per-seed appearance, tuned so that ``tools/frame_stats.py`` of the

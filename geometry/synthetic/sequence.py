@@ -177,7 +177,7 @@ def iter_frames(
     def frames_iter() -> Iterator[RenderedFrame]:
         for i in range(int(frames)):
             T = poses[i]
-            hits = trace(sc, K, T, width, height, rays, pixel_mask=mask)
+            hits = trace(sc, K, T, width, height, rays, pixel_mask=mask, shadowing=look.shadowing)
             radiance = shade(
                 hits, wrap=look.wrap, specular=look.specular, shininess=look.shininess, sheen=look.sheen
             )

@@ -103,6 +103,7 @@ def trace(
     height: int,
     rays_cam: np.ndarray | None = None,
     pixel_mask: np.ndarray | None = None,
+    shadowing: float = 1.0,
 ) -> SurfaceHits:
     """Intersect every pixel's ray with the scene and look up geometry and texture at the hits.
 
@@ -110,7 +111,8 @@ def trace(
     the per-pixel march starts there.
 
     Args: K ``3,3``; world_from_camera ``4,4``; rays_cam optional ``H*W,3`` from :func:`camera_rays` (reuse it
-    across frames); pixel_mask optional ``H,W`` bool: only these pixels are traced (the rest miss).
+    across frames); pixel_mask optional ``H,W`` bool: only these pixels are traced (the rest miss); shadowing:
+    exponent on the scene's light access, which darkens the albedo in crevices (0: none).
     Returns :class:`SurfaceHits`.
     """
     T = np.asarray(world_from_camera, dtype=np.float64)
@@ -168,8 +170,11 @@ def trace(
     footprint = th / f / np.sqrt(cos_view)
     alb, det = scene.texture.sample(u.astype(np.float32), v.astype(np.float32), footprint.astype(np.float32))
     if isinstance(scene, LumenScene):
-        alb = alb * scene.light_access(p[:, 2], c, s)[:, None]
+        access = scene.light_access(p[:, 2], c, s)
     else:
-        alb = alb * scene.light_access(p[:, 0], p[:, 1])[:, None]
+        access = scene.light_access(p[:, 0], p[:, 1])
+    if shadowing != 1.0:
+        access = access ** np.float32(shadowing)
+    alb = alb * access[:, None]
 
     return SurfaceHits(width, height, hit, depth, idx, th, dirs[idx], nrm, tu, tv, alb, det)

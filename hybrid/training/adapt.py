@@ -32,8 +32,9 @@ import torch
 from torch import nn
 
 from geometry.files import write_text_atomic
+from geometry.photometric import specular_mask
 from geometry.sfm import SfmError
-from geometry.warp import warp_image
+from geometry.warp import warp_sources
 from hybrid.config import TrainConfig, apply_overrides, to_toml
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sequence import Sequence
@@ -170,7 +171,8 @@ def probe_dataset(seq: Sequence, cfg: TrainConfig) -> TripletDataset:
 def photometric_error(model: MultiFrameDepthModel, dataset: TripletDataset, device: torch.device) -> float:
     """Mean per-pixel photometric error (SSIM + L1, minimum over t-1 and t+1, inside the field of view) of the
     model's own depth (t-1 in the cost volume) and PoseNet poses over every triplet of ``dataset`` (built
-    without augmentation)."""
+    without augmentation), with the model's own light settings: highlights left out where its
+    ``specular_threshold`` is set, the near-light gain where its ``light_falloff`` is."""
     was_training = model.training
     model.eval()
     total, count = 0.0, 0
@@ -183,14 +185,17 @@ def photometric_error(model: MultiFrameDepthModel, dataset: TripletDataset, devi
             sources, src_from_tgt, src_valid, zero_cv = model.cost_volume_inputs(batch, images, poses)
             depth = model(images[:, 0], sources, src_from_tgt, batch["K"], src_valid, zero_cv)["depth"]
             loss_poses = model.loss_source_poses(batch, poses)
-            warped, valid = [], []
-            for j, f in enumerate(batch["loss_sources"][0].tolist()):
-                w, v = warp_image(images[:, f], depth, loss_poses[:, j], batch["K"])
-                warped.append(w)
-                valid.append(v)
-            err = min_reprojection_loss(
-                images[:, 0], torch.stack(warped, 1), torch.stack(valid, 1), batch["mask"]
+            picked = batch["loss_sources"][0]
+            region, source_masks = batch["mask"], None
+            threshold = model.settings.specular_threshold
+            if threshold > 0:  # as the model's own photometric term: highlights move with the light
+                usable = ~specular_mask(images.flatten(0, 1), threshold)
+                usable = usable.view(*images.shape[:2], *usable.shape[1:])  # B,F,1,H,W
+                region, source_masks = region * usable[:, 0].to(region.dtype), usable[:, picked]
+            warped, valid = warp_sources(
+                images[:, picked], depth, loss_poses, batch["K"], model.settings.light_falloff, source_masks
             )
+            err = min_reprojection_loss(images[:, 0], warped, valid, region)
             total += float(err) * len(samples)
             count += len(samples)
     finally:

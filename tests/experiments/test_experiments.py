@@ -23,6 +23,7 @@ from experiments import (
     readme_figure,
     real_adaptation,
     self_calibration,
+    shading_contrast,
     specular_highlights,
     student_oracle_poses,
     two_view_pose,
@@ -166,6 +167,41 @@ def test_specular_highlights_measures_renders_and_draws(tmp_path):
     assert figure.stat().st_size > 1000
 
 
+def test_shading_contrast_fit_recovers_a_known_gamma():
+    # log grey = -(2 / 1.5) log r + a constant per frame + albedo noise: the pooled fit reads gamma 1.5
+    # whatever each frame's constant.
+    rng = np.random.default_rng(0)
+    samples = []
+    for offset in (0.0, 2.0, -1.0):
+        log_r = np.log(rng.uniform(20, 80, 400))
+        samples.append((offset - (2 / 1.5) * log_r + rng.normal(0, 0.05, 400), log_r))
+    row = shading_contrast.fit(samples)
+    assert row["effective_gamma"] == pytest.approx(1.5, rel=0.02)
+    assert row["explained_variance"] > 0.9 and row["frames"] == 3
+    with pytest.raises(ValueError, match="usable points"):
+        shading_contrast.fit([(np.zeros(3), np.zeros(3))])
+
+
+def test_shading_contrast_counts_only_lit_unclipped_points_in_the_frame():
+    image = np.full((40, 60, 3), 120, np.uint8)
+    image[:, :10] = 2  # dark
+    image[:, 50:] = 255  # clipped
+    K = np.array([[50.0, 0, 30], [0, 50.0, 20], [0, 0, 1]])
+    xy = np.array([[5.0, 20], [30, 20], [55, 20], [70, 20], [30, 10]])
+    log_grey, log_r = shading_contrast.frame_samples(image, K, xy, np.full(5, 40.0))
+    assert len(log_r) == 2  # the two mid-grey points inside the frame
+    assert log_r[0] == pytest.approx(np.log(40.0)) and log_r[1] == pytest.approx(np.log(40 * np.sqrt(1.04)))
+    assert log_grey == pytest.approx(np.log(120 / 255), abs=1e-3)
+
+
+def test_shading_contrast_measures_renders(tmp_path):
+    args = ["--size", "64x48", "--frames", "3", "--keypoints", "64", "--sinus", str(tmp_path / "none")]
+    report = shading_contrast.main([*args, "--appearance", "shadowing=0", "--out", str(tmp_path / "s.json")])
+    assert report["appearance"] == {"shadowing": 0.0} and len(report["sequences"]) == 4
+    for row in report["sequences"].values():
+        assert row["slope"] < 0  # nearer is brighter under the endoscope's own light
+
+
 def test_cost_volume_information(tmp_path):
     out = tmp_path / "info.json"
     report = cost_volume_information.main(
@@ -247,7 +283,7 @@ def test_two_view_pose(checkpoints, tmp_path):
 
 def test_loss_landscape(tmp_path):
     args = ["--steps", "1", "--size", "64", "64", "--frames", "4", "--sequences", "1", "--keypoints", "32"]
-    args += ["--light-falloff", "0", "1", "--appearance", "specular=0", "flicker=0"]
+    args += ["--light-falloff", "0", "1", "--gamma-min", "1.0", "--appearance", "specular=0", "flicker=0"]
     report = loss_landscape.main(args + ["--out", str(tmp_path / "ll.json"), "--threads", "1"])
     losses = report["results"]["lumen"]["step1"]
     assert set(losses["pixel_automask"]) >= {"gt", "constant", "pose:identity"}
@@ -255,9 +291,11 @@ def test_loss_landscape(tmp_path):
     # The near-light gain changes the loss of every variant (exponent 1 against brightness constancy).
     assert losses["pixel_automask_light1"]["gt"] != losses["pixel_automask"]["gt"]
     assert losses["illumination"]["pose:identity"] == losses["illumination"]["gt"]  # it sees no pose
-    assert losses["illumination"]["pose:identity"] == losses["illumination"]["gt"]  # it sees no pose
-    with pytest.raises(SystemExit):
-        loss_landscape.main(args[:10] + ["--appearance", "glare=1", "--out", str(tmp_path / "x.json")])
+    # a free gamma fits each frame at least as well as the fixed one
+    assert losses["illumination_gamma1"]["gt"] <= losses["illumination"]["gt"] + 1e-9
+    for bad in ("glare=1", "specular=high"):
+        with pytest.raises(SystemExit):
+            loss_landscape.main(args[:10] + ["--appearance", bad, "--out", str(tmp_path / "x.json")])
 
 
 def test_param_counts():

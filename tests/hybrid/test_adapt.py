@@ -237,3 +237,24 @@ def test_a_partial_colmap_reconstruction_is_reported_as_such():
     partial = sfm_notes({"registered": 12, "frames": 35, "points": 90})
     assert len(partial) == 2 and "only 12 of 35 frames" in partial[1] and "other 23" in partial[1]
     assert len(sfm_notes({"registered": 18, "frames": 35, "points": 90})) == 1  # just over half
+
+
+def test_photometric_error_leaves_out_highlights_as_the_models_term_does(world):
+    """With the model's specular threshold set, pixels at or above it do not count: a threshold every pixel
+    reaches leaves nothing to measure (0), the clipped glints alone change the figure."""
+    import dataclasses
+
+    _, seq_dir, _ = world
+    cfg = make_config("smoke")
+    probe = probe_dataset(read_sequence(seq_dir), cfg)
+    torch.manual_seed(0)
+    model = build_student(cfg)
+    cpu = torch.device("cpu")
+    plain = photometric_error(model, probe, cpu)
+    assert plain > 0
+    model.settings = dataclasses.replace(model.settings, specular_threshold=1e-6)
+    assert photometric_error(model, probe, cpu) == 0.0
+    # the render's glints clip (every channel 1.0): leaving only those out changes the figure
+    assert max(float(probe[i]["images"].amin(1).max()) for i in range(len(probe))) == 1.0
+    model.settings = dataclasses.replace(model.settings, specular_threshold=1.0)
+    assert 0 < photometric_error(model, probe, cpu) != pytest.approx(plain, rel=1e-4)

@@ -54,6 +54,7 @@ PAPER = {
         "specular_threshold": 0.0,  # not the paper's: highlights count as tissue
         "illumination": 0.0,  # not the paper's: shading is no depth cue
         "illumination_gamma": 2.2,
+        "illumination_gamma_min": 0.0,  # the gamma is fixed
     },
     "data": {
         "width": 320,  # input 320x256
@@ -227,6 +228,8 @@ def test_the_illumination_term_needs_a_weight_and_a_display_gamma():
     assert cfg.loss.illumination == cfg.teacher.illumination == 0.05 and cfg.loss.illumination_gamma == 2.2
     for key, bad in (
         ("loss.illumination_gamma", "0.5"),
+        ("loss.illumination_gamma_min", "0.3"),
+        ("loss.illumination_gamma_min", "2.5"),  # above the gamma
         ("loss.illumination", "-1"),
         ("teacher.illumination", "-1"),
     ):
@@ -244,7 +247,9 @@ def test_light_falloff_must_be_a_plausible_exponent():
 def test_the_light_settings_reach_both_networks():
     from hybrid.models import build_student, build_teacher
 
-    cfg = make_config("smoke", overrides=["loss.specular_threshold=0.9", "loss.light_falloff=1.0"])
+    overrides = ["loss.specular_threshold=0.9", "loss.light_falloff=1.0", "loss.illumination_gamma_min=1.2"]
+    cfg = make_config("smoke", overrides=overrides)
     student, teacher = build_student(cfg), build_teacher(cfg)
     assert student.settings.specular_threshold == 0.9 and student.settings.light_falloff == 1.0
     assert teacher.loss_weights.specular_threshold == 0.9 and teacher.loss_weights.light_falloff == 1.0
+    assert student.settings.illumination_gamma_min == teacher.loss_weights.illumination_gamma_min == 1.2

@@ -441,3 +441,42 @@ def test_illumination_decline_counts_only_lit_unclipped_pixels_and_reaches_the_d
     assert d.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="image must be B,3,H,W"):
         illumination_decline_loss(image[:, :1], depth, K)
+
+
+def test_illumination_decline_free_gamma_fits_a_camera_of_unknown_gamma():
+    # Shown with gamma 1.2, the shading has more contrast than gamma 2.2 reads into it: the fixed-gamma term
+    # scores a depth of exaggerated contrast (log depth x 2.2 / 1.2) below the truth; the free gamma (1.2 is
+    # one of the 7 tried) scores the truth best, a constant depth worst.
+    image, depth, K = _lit_tilted_plane(gamma=1.2)
+    med = depth.median()
+    exaggerated = med * (depth / med) ** (2.2 / 1.2)
+    assert illumination_decline_loss(image, exaggerated, K, gamma=2.2) < illumination_decline_loss(
+        image, depth, K, gamma=2.2
+    )
+    free = dict(gamma=2.2, gamma_min=1.0, gamma_steps=7)
+    at_truth = illumination_decline_loss(image, depth, K, **free)
+    assert at_truth < 0.01
+    for contrast in (0.5, 2.2 / 1.2 + 0.5):
+        wrong = med * (depth / med) ** contrast
+        assert illumination_decline_loss(image, wrong, K, **free) > at_truth + 0.01
+    assert illumination_decline_loss(image, torch.full_like(depth, float(med)), K, **free) > at_truth + 0.05
+    # one gamma is the fixed term, and the gradient reaches the depth through the chosen gamma
+    assert illumination_decline_loss(image, exaggerated, K, gamma=1.6, gamma_min=1.6, gamma_steps=2) == (
+        pytest.approx(float(illumination_decline_loss(image, exaggerated, K, gamma=1.6)), rel=1e-6)
+    )
+    d = exaggerated.clone().requires_grad_()
+    illumination_decline_loss(image, d, K, **free).backward()
+    assert d.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="gamma_min"):
+        illumination_decline_loss(image, depth, K, gamma=2.2, gamma_min=2.5)
+
+
+def test_illumination_decline_free_gamma_picks_each_image_its_own():
+    # A batch of two cameras (gamma 1.2 and 2.2): each image is scored with its own best gamma, so the
+    # batch's loss at the truth stays as low as each image's alone.
+    low, depth, K = _lit_tilted_plane(gamma=1.2)
+    high, _, _ = _lit_tilted_plane(gamma=2.2)
+    images, depths, Ks = torch.cat([low, high]), torch.cat([depth, depth]), torch.cat([K, K])
+    free = dict(gamma=2.2, gamma_min=1.2, gamma_steps=6)
+    assert illumination_decline_loss(images, depths, Ks, **free) < 0.01
+    assert illumination_decline_loss(images, depths, Ks, gamma=2.2) > 0.05

@@ -64,3 +64,13 @@ def test_fov_mask():
     assert seq.mask is not None and seq.mask.shape == (48, 64) and 0.5 < seq.mask.mean() < 0.8
     assert (seq.images[:, ~seq.mask] == 0).all() and (seq.depths[:, ~seq.mask] == 0).all()
     assert (seq.depths[:, seq.mask] > 0).all()
+
+
+def test_shadowing_override_only_brightens():
+    # Rendering without the crevices' shadows (Appearance.shadowing = 0) leaves the geometry and brightens
+    # the frames where light reaches less; the default (1) is the scene as modelled.
+    kw = dict(frames=2, size=(64, 48), seed=3, flicker=0.0, auto_exposure=0.0)
+    shadowed = render_sequence("surface", **kw)
+    lit = render_sequence("surface", shadowing=0.0, **kw)
+    assert np.array_equal(shadowed.depths, lit.depths)
+    assert lit.images.astype(float).mean() > shadowed.images.astype(float).mean()

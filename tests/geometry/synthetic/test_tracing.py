@@ -167,3 +167,15 @@ def test_texture_is_attached_to_the_surface(surface):
     h2 = trace(surface, K, T2, 40, 32, rays_cam=rays)
     assert np.allclose(h2.dirs[0] * h2.distance[0] + T2[:3, 3], point, atol=1e-3)
     assert np.allclose(h2.albedo[0], h1.albedo[k], atol=2e-3)
+
+
+def test_shadowing_scales_the_light_access_of_crevices(surface):
+    # Shadowing is an exponent on the scene's light access: 1 is the scene as modelled, 0 lights crevices
+    # fully (albedo = texture), 0.5 takes the square root of the darkening; geometry is untouched.
+    K = pinhole_intrinsics(40, 32, hfov_deg=60.0)
+    T = _look([0.0, 0.0, surface.s_min - 60.0], [0.0, 0.0, 1.0])
+    full, none, half = (trace(surface, K, T, 40, 32, shadowing=s) for s in (1.0, 0.0, 0.5))
+    assert np.array_equal(full.depth, none.depth)
+    access = full.albedo[:, 0] / none.albedo[:, 0]
+    assert access.min() < 0.9 and access.max() <= 1.0 + 1e-5  # some crevice in view, nothing brightened
+    assert np.allclose(half.albedo[:, 0] / none.albedo[:, 0], np.sqrt(access), rtol=1e-4)
