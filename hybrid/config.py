@@ -208,9 +208,18 @@ def _cpu() -> TrainConfig:
         cost_aggregation=7,
         cost_normalisation="standardise",
     )
-    # Not set here: loss.specular_threshold and loss/teacher.illumination (docs/multi_frame.md 3d: the
-    # shading term halves the lumen's error and the real sequence's, but exaggerates the surface family's).
-    cfg.loss = LossConfig(scale_band=0.1, pose_prior=1.0, pose_prior_in_photometric=True, cross_teaching=0.5)
+    # Not in the paper: specular highlights left out of the photometric terms, and the shading under the
+    # endoscope's own light as a depth cue with its gamma free in 1.0-2.2 (docs/multi_frame.md 3d, 3e: with
+    # a fixed gamma of 2.2 the term exaggerated the surfaces' depth; free, both families gain).
+    cfg.loss = LossConfig(
+        scale_band=0.1,
+        pose_prior=1.0,
+        pose_prior_in_photometric=True,
+        cross_teaching=0.5,
+        specular_threshold=0.9,
+        illumination=0.05,
+        illumination_gamma_min=1.0,
+    )
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(
         flow_max_steps=100,
@@ -220,6 +229,7 @@ def _cpu() -> TrainConfig:
         frame_step_max=3,
         scale_band=0.1,
         pose_source="two_view_drop",
+        illumination=0.05,
     )
     cfg.log_every, cfg.checkpoint_every = 10, 100
     return cfg

@@ -6,7 +6,8 @@ run must show is checked on the same run (one training per run keeps the suite s
   renders they do not yet beat the initialisation there).
 - ``smoke_with_cpu_departures``: the smoke preset with the ``cpu`` preset's departures from the paper
   (classical two-view poses in teacher and student, fitted length, pose prior, wider frame steps, PoseNet
-  from the teacher, cross-teaching 0.5): the end-to-end test of those options. Besides the pin: the
+  from the teacher, cross-teaching 0.5, highlights left out, the shading term with a free gamma): the
+  end-to-end test of those options. Besides the pin: the
   student's PoseNet started from the teacher's and moved little from it.
 
 The pin: every logged term of every step (teacher flow, teacher depth, student) equals the value recorded
@@ -56,6 +57,14 @@ RUNS = {
         "loss.cross_teaching=0.5",
         "--set",
         "model.pose_init=teacher",
+        "--set",
+        "loss.specular_threshold=0.9",
+        "--set",
+        "loss.illumination=0.05",
+        "--set",
+        "teacher.illumination=0.05",
+        "--set",
+        "loss.illumination_gamma_min=1.0",
         "--set",
         "optim.max_steps=6",
     ],
