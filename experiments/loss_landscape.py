@@ -12,11 +12,12 @@ loss (``learning.losses.illumination_decline_loss``: the shading under the camer
 the cpu preset's ``data.frame_step_max``. ``--appearance`` renders the sequences with rendering effects
 changed (which effect misleads a loss), ``--specular-threshold`` adds each loss with specular highlights
 left out (``_masked``), ``--light-falloff`` with the near-light gain (``_lightE``), ``--gamma-min`` the
-illumination loss with a free gamma (``_gammaG``); results per family and per sequence.
+illumination loss with a free gamma (``_gammaG``), ``--without-cos`` without its cos term (``_nocos``);
+results per family and per sequence.
 
     python -m experiments.loss_landscape [--steps 1 3] [--size 128 96] [--frames 20] [--only I ...]
         [--appearance FIELD=VALUE ...] [--specular-threshold T] [--light-falloff E ...] [--gamma G]
-        [--gamma-min G ...]
+        [--gamma-min G ...] [--without-cos]
         [--out experiments/results/loss_landscape.json]
 """
 
@@ -89,6 +90,11 @@ def main(argv: list[str] | None = None) -> dict:
         nargs="+",
         default=[],
         help="adds the illumination loss with its gamma free in [G, --gamma] (names get _gammaG)",
+    )
+    p.add_argument(
+        "--without-cos",
+        action="store_true",
+        help="adds every illumination loss without its cos term (the normals from the depth; names get _nocos)",
     )
     add_output_argument(p, "loss_landscape")
     add_appearance_argument(p)
@@ -163,10 +169,13 @@ def main(argv: list[str] | None = None) -> dict:
                     # single-frame: the shading under the camera's light (sees no pose, so pose rows equal gt)
                     lit = None if usable is None else usable[t : t + 1]
                     illumination = {
-                        "illumination" + (f"_gamma{g:g}" if g else ""): illumination_decline_loss(
-                            target, depth, K, args.gamma, lit, gamma_min=g
+                        "illumination"
+                        + (f"_gamma{g:g}" if g else "")
+                        + ("" if normals else "_nocos"): illumination_decline_loss(
+                            target, depth, K, args.gamma, lit, gamma_min=g, use_normals=normals
                         )
                         for g in [None, *args.gamma_min]
+                        for normals in ([True, False] if args.without_cos else [True])
                     }
                     for loss_name, value in (
                         ("patch_support", patch["support"]),

@@ -396,6 +396,7 @@ def illumination_decline_loss(
     dark_floor: float = 0.04,
     gamma_min: float | None = None,
     gamma_steps: int = 5,
+    use_normals: bool = True,
 ) -> torch.Tensor:
     """How far the depth is from explaining the image's shading under the endoscope's own light.
 
@@ -414,7 +415,8 @@ def illumination_decline_loss(
     the shading asks for (log depth follows ``gamma / 2`` times log intensity), and the camera's tone curve,
     its black level, vignetting and shadows in crevices all make the image's contrast differ from the
     geometry's; a free gamma keeps the term's pattern (where it is far) and leaves the amount, within the
-    range, to the photometric terms. Returns a scalar.
+    range, to the photometric terms. ``use_normals=False`` leaves out the ``cos`` term (the surface's angle
+    to the light, from the depth's normals). Returns a scalar.
     """
     _check_depth("depth", depth)
     if image.ndim != 4 or image.shape[1] != 3 or image.shape[-2:] != depth.shape[-2:]:
@@ -436,7 +438,7 @@ def illumination_decline_loss(
     r = points.norm(dim=1, keepdim=True).clamp(min=_EPS)
     normals = kornia.geometry.depth.depth_to_normals(depth, K.to(depth.dtype))
     cos = ((normals * points).sum(1, keepdim=True) / r).abs().clamp(min=0.05)
-    geometry_term = 2 * r.log() - cos.log()
+    geometry_term = 2 * r.log() - (cos.log() if use_normals else 0)
     log_grey = grey.clamp(min=dark_floor).log()
     weight = ok.to(depth.dtype)
     count = weight.flatten(1).sum(1)

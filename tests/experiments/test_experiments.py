@@ -283,7 +283,7 @@ def test_two_view_pose(checkpoints, tmp_path):
 
 def test_loss_landscape(tmp_path):
     args = ["--steps", "1", "--size", "64", "64", "--frames", "4", "--sequences", "1", "--keypoints", "32"]
-    args += ["--light-falloff", "0", "1", "--gamma-min", "1.0", "--appearance", "specular=0", "flicker=0"]
+    args += ["--light-falloff", "0", "1", "--gamma-min", "1.0", "--without-cos", "--appearance", "specular=0", "flicker=0"]
     report = loss_landscape.main(args + ["--out", str(tmp_path / "ll.json"), "--threads", "1"])
     losses = report["results"]["lumen"]["step1"]
     assert set(losses["pixel_automask"]) >= {"gt", "constant", "pose:identity"}
@@ -293,6 +293,7 @@ def test_loss_landscape(tmp_path):
     assert losses["illumination"]["pose:identity"] == losses["illumination"]["gt"]  # it sees no pose
     # a free gamma fits each frame at least as well as the fixed one
     assert losses["illumination_gamma1"]["gt"] <= losses["illumination"]["gt"] + 1e-9
+    assert losses["illumination_gamma1_nocos"]["gt"] != losses["illumination_gamma1"]["gt"]
     for bad in ("glare=1", "specular=high"):
         with pytest.raises(SystemExit):
             loss_landscape.main(args[:10] + ["--appearance", bad, "--out", str(tmp_path / "x.json")])

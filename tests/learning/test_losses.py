@@ -480,3 +480,15 @@ def test_illumination_decline_free_gamma_picks_each_image_its_own():
     free = dict(gamma=2.2, gamma_min=1.2, gamma_steps=6)
     assert illumination_decline_loss(images, depths, Ks, **free) < 0.01
     assert illumination_decline_loss(images, depths, Ks, gamma=2.2) > 0.05
+
+
+def test_illumination_decline_without_normals_leaves_out_the_surface_angle():
+    # The tilted plane's shading holds cos(theta): with the normals the truth explains it, without them the
+    # cos is left unexplained (the loss rises).
+    image, depth, K = _lit_tilted_plane()
+    with_normals = illumination_decline_loss(image, depth, K)
+    without = illumination_decline_loss(image, depth, K, use_normals=False)
+    assert with_normals < 0.01 < without
+    d = depth.clone().requires_grad_()
+    illumination_decline_loss(image, d * (1 + 0.1 * torch.rand_like(d)), K, use_normals=False).backward()
+    assert d.grad.abs().sum() > 0
