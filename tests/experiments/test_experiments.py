@@ -283,7 +283,17 @@ def test_two_view_pose(checkpoints, tmp_path):
 
 def test_loss_landscape(tmp_path):
     args = ["--steps", "1", "--size", "64", "64", "--frames", "4", "--sequences", "1", "--keypoints", "32"]
-    args += ["--light-falloff", "0", "1", "--gamma-min", "1.0", "--without-cos", "--appearance", "specular=0", "flicker=0"]
+    args += [
+        "--light-falloff",
+        "0",
+        "1",
+        "--gamma-min",
+        "1.0",
+        "--without-cos",
+        "--appearance",
+        "specular=0",
+        "flicker=0",
+    ]
     report = loss_landscape.main(args + ["--out", str(tmp_path / "ll.json"), "--threads", "1"])
     losses = report["results"]["lumen"]["step1"]
     assert set(losses["pixel_automask"]) >= {"gt", "constant", "pose:identity"}
