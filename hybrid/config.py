@@ -113,8 +113,8 @@ class LossConfig:
     illumination: float = LossWeights.illumination
     illumination_gamma: float = 2.2
     # > 0: the term's gamma is free in [illumination_gamma_min, illumination_gamma], fitted to each image
-    # (experiments.shading_contrast: real and rendered frames need 0.85-1.95). 0 = fixed at
-    # illumination_gamma.
+    # (experiments.shading_contrast: a rough fit reads 0.85-1.95 on real and rendered frames). 0 = fixed
+    # at illumination_gamma.
     illumination_gamma_min: float = 0.0
 
 

@@ -436,9 +436,11 @@ def illumination_decline_loss(
         ok = ok & (_check_mask(mask, depth, "mask") > 0.5)
     points = backproject(depth, K)  # B,3,H,W
     r = points.norm(dim=1, keepdim=True).clamp(min=_EPS)
-    normals = kornia.geometry.depth.depth_to_normals(depth, K.to(depth.dtype))
-    cos = ((normals * points).sum(1, keepdim=True) / r).abs().clamp(min=0.05)
-    geometry_term = 2 * r.log() - (cos.log() if use_normals else 0)
+    geometry_term = 2 * r.log()
+    if use_normals:
+        normals = kornia.geometry.depth.depth_to_normals(depth, K.to(depth.dtype))
+        cos = ((normals * points).sum(1, keepdim=True) / r).abs().clamp(min=0.05)
+        geometry_term = geometry_term - cos.log()
     log_grey = grey.clamp(min=dark_floor).log()
     weight = ok.to(depth.dtype)
     count = weight.flatten(1).sum(1)

@@ -299,6 +299,14 @@ class MultiFrameDepthModel(nn.Module):
         )
         return torch.where(trusted[..., None, None], fitted, predicted), fitted, trusted
 
+    def off_highlights(self, images: torch.Tensor) -> torch.Tensor | None:
+        """``B,F,1,H,W`` bool: each frame of ``images`` ``B,F,3,H,W`` off its specular highlights
+        (``settings.specular_threshold``); None when the threshold is 0."""
+        if self.settings.specular_threshold <= 0:
+            return None
+        usable = ~specular_mask(images.flatten(0, 1), self.settings.specular_threshold)
+        return usable.view(*images.shape[:2], *usable.shape[1:])
+
     def photometric_term(
         self,
         batch: dict,
@@ -319,9 +327,8 @@ class MultiFrameDepthModel(nn.Module):
         target = images[:, 0]
         sources = images[:, batch["loss_sources"][0]]  # B,S,3,H,W
         frame_masks = {}
-        if self.settings.specular_threshold > 0:
-            usable = ~specular_mask(images.flatten(0, 1), self.settings.specular_threshold)
-            usable = usable.view(*images.shape[:2], *usable.shape[1:])  # B,F,1,H,W
+        usable = self.off_highlights(images)
+        if usable is not None:
             frame_masks = dict(target_mask=usable[:, 0], source_masks=usable[:, batch["loss_sources"][0]])
             loss_mask = (mask if loss_mask is None else loss_mask) * usable[:, 0].to(mask.dtype)
         if src_from_tgt is None:

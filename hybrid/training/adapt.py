@@ -32,7 +32,6 @@ import torch
 from torch import nn
 
 from geometry.files import write_text_atomic
-from geometry.photometric import specular_mask
 from geometry.sfm import SfmError
 from geometry.warp import warp_sources
 from hybrid.config import TrainConfig, apply_overrides, to_toml
@@ -187,10 +186,8 @@ def photometric_error(model: MultiFrameDepthModel, dataset: TripletDataset, devi
             loss_poses = model.loss_source_poses(batch, poses)
             picked = batch["loss_sources"][0]
             region, source_masks = batch["mask"], None
-            threshold = model.settings.specular_threshold
-            if threshold > 0:  # as the model's own photometric term: highlights move with the light
-                usable = ~specular_mask(images.flatten(0, 1), threshold)
-                usable = usable.view(*images.shape[:2], *usable.shape[1:])  # B,F,1,H,W
+            usable = model.off_highlights(images)  # as the model's own photometric term
+            if usable is not None:
                 region, source_masks = region * usable[:, 0].to(region.dtype), usable[:, picked]
             warped, valid = warp_sources(
                 images[:, picked], depth, loss_poses, batch["K"], model.settings.light_falloff, source_masks
