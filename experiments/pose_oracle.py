@@ -72,6 +72,7 @@ class OracleStep(nn.Module):
         self.light_falloff, self.specular = cfg.loss.light_falloff, cfg.loss.specular_threshold
         self.illumination, self.gamma = cfg.teacher.illumination, cfg.loss.illumination_gamma
         self.gamma_min = cfg.loss.illumination_gamma_min or None
+        self.normals = cfg.loss.illumination_normals
         self.log: dict = {}
 
     def parameters_trained(self) -> list[nn.Parameter]:
@@ -116,7 +117,7 @@ class OracleStep(nn.Module):
             if self.illumination > 0:
                 lit = batch["mask"] if target_ok is None else batch["mask"] * target_ok
                 loss = loss + self.illumination * illumination_decline_loss(
-                    target, depth, K, self.gamma, lit, gamma_min=self.gamma_min
+                    target, depth, K, self.gamma, lit, gamma_min=self.gamma_min, use_normals=self.normals
                 )
             if self.band > 0:
                 loss = loss + self.band * scale_band_loss(depth, self.band_mm)

@@ -116,6 +116,10 @@ class LossConfig:
     # (experiments.shading_contrast: a rough fit reads 0.85-1.95 on real and rendered frames). 0 = fixed
     # at illumination_gamma.
     illumination_gamma_min: float = 0.0
+    # False: the term leaves out the cos of the incidence angle (the normals from the depth), keeping only
+    # the distance fall-off (docs/multi_frame.md 3e: the landscape then halves the lumen's preference for
+    # half contrast under the free gamma).
+    illumination_normals: bool = True
 
 
 @dataclass

@@ -112,6 +112,7 @@ def build_student(cfg: TrainConfig) -> MultiFrameDepthModel:
             specular_threshold=cfg.loss.specular_threshold,
             illumination_gamma=cfg.loss.illumination_gamma,
             illumination_gamma_min=cfg.loss.illumination_gamma_min,
+            illumination_normals=cfg.loss.illumination_normals,
         )
     )
 
@@ -131,6 +132,7 @@ def build_teacher(cfg: TrainConfig) -> AFTeacher:
             specular_threshold=cfg.loss.specular_threshold,
             illumination_gamma=cfg.loss.illumination_gamma,
             illumination_gamma_min=cfg.loss.illumination_gamma_min,
+            illumination_normals=cfg.loss.illumination_normals,
         ),
         pose_source=cfg.teacher.pose_source,
     )

@@ -111,6 +111,7 @@ class ModelSettings:
     # is free in [illumination_gamma_min, illumination_gamma], fitted to each image.
     illumination_gamma: float = 2.2
     illumination_gamma_min: float = 0.0
+    illumination_normals: bool = True  # False: the term leaves out the cos (distance fall-off only)
 
     def __post_init__(self) -> None:
         if self.cost_volume_poses not in COST_VOLUME_POSES:
@@ -474,6 +475,7 @@ class MultiFrameDepthModel(nn.Module):
                 self.settings.illumination_gamma,
                 lit,
                 gamma_min=self.settings.illumination_gamma_min or None,
+                use_normals=self.settings.illumination_normals,
             )
         if weights.pose_prior > 0:
             if fitted is not None:

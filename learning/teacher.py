@@ -95,6 +95,7 @@ class TeacherLossWeights:
     illumination: float = 0.0
     illumination_gamma: float = 2.2
     illumination_gamma_min: float = 0.0
+    illumination_normals: bool = True  # False: the term leaves out the cos (distance fall-off only)
 
 
 def _area(image: torch.Tensor, size: torch.Size) -> torch.Tensor:
@@ -454,6 +455,7 @@ class AFTeacher(nn.Module):
                 w.illumination_gamma,
                 mask * (1 if off is None else off),
                 gamma_min=w.illumination_gamma_min or None,
+                use_normals=w.illumination_normals,
             )
             total = total + w.illumination * terms["illumination"]
         if w.scale_band > 0:

@@ -55,6 +55,7 @@ PAPER = {
         "illumination": 0.0,  # not the paper's: shading is no depth cue
         "illumination_gamma": 2.2,
         "illumination_gamma_min": 0.0,  # the gamma is fixed
+        "illumination_normals": True,  # unused while the term is off
     },
     "data": {
         "width": 320,  # input 320x256
@@ -255,3 +256,7 @@ def test_the_light_settings_reach_both_networks():
     assert student.settings.specular_threshold == 0.9 and student.settings.light_falloff == 1.0
     assert teacher.loss_weights.specular_threshold == 0.9 and teacher.loss_weights.light_falloff == 1.0
     assert student.settings.illumination_gamma_min == teacher.loss_weights.illumination_gamma_min == 1.2
+    assert student.settings.illumination_normals and teacher.loss_weights.illumination_normals
+    flat = make_config("smoke", overrides=["loss.illumination_normals=false"])
+    assert not build_student(flat).settings.illumination_normals
+    assert not build_teacher(flat).loss_weights.illumination_normals

@@ -451,6 +451,20 @@ def test_the_illumination_term_scores_the_finest_depth_off_the_highlights():
     )
 
 
+def test_the_illumination_term_leaves_out_the_cos_without_normals():
+    batch = _batch()
+    weights = LossWeights(illumination=0.05, **NO_TEACHING)
+    logs = {}
+    for normals in (True, False):
+        model = MultiFrameDepthModel(ModelSettings(num_bins=8, illumination_normals=normals)).train()
+        torch.manual_seed(0)
+        _, logs[normals], outputs = model.training_losses(batch, teacher=None, weights=weights)
+        depth, target = outputs["depth"].detach(), batch["images"][:, 0]
+        expected = illumination_decline_loss(target, depth, batch["K"], 2.2, batch["mask"], use_normals=normals)
+        assert logs[normals]["illumination"] == pytest.approx(float(expected), rel=1e-5)
+    assert logs[False]["illumination"] != pytest.approx(logs[True]["illumination"], rel=1e-4)
+
+
 def test_consistency_mask_moves_cross_teaching_to_the_untrusted_pixels():
     torch.manual_seed(0)
     settings = dict(num_bins=8, d_min_init=5.0, d_max_init=80.0)

@@ -272,6 +272,13 @@ def test_the_illumination_term_adds_to_the_depth_stage_with_its_weight(teacher):
     assert "illumination" not in off and on["illumination"] > 0
     assert on["illumination"] == pytest.approx(float(illumination_decline_loss(target, depth, K)), rel=1e-4)
     assert float(total_on - total_off) == pytest.approx(0.5 * on["illumination"], rel=1e-4)
+    # Without the normals the term is the distance fall-off alone: another figure, the one the loss gives.
+    _, flat = _losses_with(
+        teacher, target, source.unsqueeze(1), K, "depth", illumination=0.5, illumination_normals=False
+    )
+    expected = float(illumination_decline_loss(target, depth, K, use_normals=False))
+    assert flat["illumination"] == pytest.approx(expected, rel=1e-4)
+    assert flat["illumination"] != pytest.approx(on["illumination"], rel=1e-3)
 
 
 def test_per_sample_offsets_match_the_shared_ones(teacher):
