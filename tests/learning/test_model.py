@@ -460,7 +460,9 @@ def test_the_illumination_term_leaves_out_the_cos_without_normals():
         torch.manual_seed(0)
         _, logs[normals], outputs = model.training_losses(batch, teacher=None, weights=weights)
         depth, target = outputs["depth"].detach(), batch["images"][:, 0]
-        expected = illumination_decline_loss(target, depth, batch["K"], 2.2, batch["mask"], use_normals=normals)
+        expected = illumination_decline_loss(
+            target, depth, batch["K"], 2.2, batch["mask"], use_normals=normals
+        )
         assert logs[normals]["illumination"] == pytest.approx(float(expected), rel=1e-5)
     assert logs[False]["illumination"] != pytest.approx(logs[True]["illumination"], rel=1e-4)
 
