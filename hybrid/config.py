@@ -117,8 +117,8 @@ class LossConfig:
     # at illumination_gamma.
     illumination_gamma_min: float = 0.0
     # False: the term leaves out the cos of the incidence angle (the normals from the depth), keeping only
-    # the distance fall-off (docs/multi_frame.md 3e: the landscape then halves the lumen's preference for
-    # half contrast under the free gamma).
+    # the distance fall-off. The landscape favoured it; trained, it exaggerated the surfaces' depth
+    # twofold (docs/multi_frame.md 3g).
     illumination_normals: bool = True
 
 

@@ -456,6 +456,7 @@ def test_the_illumination_term_leaves_out_the_cos_without_normals():
     weights = LossWeights(illumination=0.05, **NO_TEACHING)
     logs = {}
     for normals in (True, False):
+        torch.manual_seed(0)  # the same weights, so the same depth: only the term differs
         model = MultiFrameDepthModel(ModelSettings(num_bins=8, illumination_normals=normals)).train()
         torch.manual_seed(0)
         _, logs[normals], outputs = model.training_losses(batch, teacher=None, weights=weights)
