@@ -71,7 +71,7 @@ class OracleStep(nn.Module):
         self.band, self.band_mm = cfg.teacher.scale_band, tuple(cfg.loss.scale_band_mm)
         self.light_falloff, self.specular = cfg.loss.light_falloff, cfg.loss.specular_threshold
         self.illumination, self.gamma = cfg.teacher.illumination, cfg.loss.illumination_gamma
-        self.gamma_min = cfg.loss.illumination_gamma_min or None
+        self.gamma_min = cfg.loss.illumination_gamma_min
         self.normals = cfg.loss.illumination_normals
         self.log: dict = {}
 

@@ -410,8 +410,8 @@ def illumination_decline_loss(
     ``B,1,H,W`` (e.g. the field of view off specular highlights). Pixels darker than ``dark_floor`` (the
     black level crushes them) or with a clipped channel do not count.
 
-    ``gamma_min`` makes the gamma free in [gamma_min, gamma]: each image is scored with the one of
-    ``gamma_steps`` evenly spaced gammas that fits its depth best. The gamma sets how much depth contrast
+    ``gamma_min`` (None or 0: fixed) makes the gamma free in [gamma_min, gamma]: each image is scored with
+    the one of ``gamma_steps`` evenly spaced gammas that fits its depth best. The gamma sets how much depth contrast
     the shading asks for (log depth follows ``gamma / 2`` times log intensity), and the camera's tone curve,
     its black level, vignetting and shadows in crevices all make the image's contrast differ from the
     geometry's; a free gamma keeps the term's pattern (where it is far) and leaves the amount, within the
@@ -424,7 +424,7 @@ def illumination_decline_loss(
             f"image must be B,3,H,W matching depth {tuple(depth.shape)}, got {tuple(image.shape)}"
         )
     gammas = [float(gamma)]
-    if gamma_min is not None:
+    if gamma_min:  # None or 0: the gamma is fixed, as the configs' 0 says
         if not 0.0 < gamma_min <= gamma or gamma_steps < 2:
             raise ValueError(
                 f"need 0 < gamma_min <= gamma and gamma_steps >= 2, got {gamma_min}, {gamma}, {gamma_steps}"

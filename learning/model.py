@@ -474,7 +474,7 @@ class MultiFrameDepthModel(nn.Module):
                 batch["K"],
                 self.settings.illumination_gamma,
                 lit,
-                gamma_min=self.settings.illumination_gamma_min or None,
+                gamma_min=self.settings.illumination_gamma_min,
                 use_normals=self.settings.illumination_normals,
             )
         if weights.pose_prior > 0:

@@ -454,7 +454,7 @@ class AFTeacher(nn.Module):
                 K,
                 w.illumination_gamma,
                 mask * (1 if off is None else off),
-                gamma_min=w.illumination_gamma_min or None,
+                gamma_min=w.illumination_gamma_min,
                 use_normals=w.illumination_normals,
             )
             total = total + w.illumination * terms["illumination"]

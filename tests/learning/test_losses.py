@@ -469,6 +469,10 @@ def test_illumination_decline_free_gamma_fits_a_camera_of_unknown_gamma():
     assert d.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="gamma_min"):
         illumination_decline_loss(image, depth, K, gamma=2.2, gamma_min=2.5)
+    # 0, the configs' "fixed", is the fixed gamma
+    assert illumination_decline_loss(image, depth, K, gamma=2.2, gamma_min=0.0) == illumination_decline_loss(
+        image, depth, K, gamma=2.2
+    )
 
 
 def test_illumination_decline_free_gamma_picks_each_image_its_own():
