@@ -315,10 +315,12 @@ class MultiFrameDepthModel(nn.Module):
         poses: dict[int, torch.Tensor],
         src_from_tgt: torch.Tensor | None = None,
         region: torch.Tensor | None = None,
+        usable: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Patch (learnable or fixed) or per-pixel photometric loss, averaged over the decoder scales, warping
         with ``src_from_tgt`` ``B,S,4,4`` (default: :meth:`photometric_poses`), counted only inside
-        ``region`` ``B,1,H,W`` (bool; None = everywhere)."""
+        ``region`` ``B,1,H,W`` (bool; None = everywhere) and off the highlights ``usable`` ``B,F,1,H,W``
+        (default: :meth:`off_highlights` of the batch's frames)."""
         images, K, mask = batch["images"], batch["K"], batch["mask"]
         in_region = loss_mask = None
         if region is not None:  # gates the target's pixels (keypoints) only, not where sources are sampled
@@ -328,7 +330,8 @@ class MultiFrameDepthModel(nn.Module):
         target = images[:, 0]
         sources = images[:, batch["loss_sources"][0]]  # B,S,3,H,W
         frame_masks = {}
-        usable = self.off_highlights(images)
+        if usable is None:
+            usable = self.off_highlights(images)
         if usable is not None:
             frame_masks = dict(target_mask=usable[:, 0], source_masks=usable[:, batch["loss_sources"][0]])
             loss_mask = (mask if loss_mask is None else loss_mask) * usable[:, 0].to(mask.dtype)
@@ -436,6 +439,7 @@ class MultiFrameDepthModel(nn.Module):
         outputs = self.depth_net(target_aug, sources, src_from_tgt, K, src_valid, zero_cv)
         photometric_poses, fitted, trusted = self.photometric_poses(batch, outputs, poses)
         terms = {}
+        usable = self.off_highlights(batch["images"])  # once: the photometric and shading terms share it
         teacher_depth = cv_trusted = None
         if weights.cross_teaching > 0:
             if teacher is None:
@@ -455,7 +459,9 @@ class MultiFrameDepthModel(nn.Module):
                 range_depth = median_align(teacher_depth, outputs["depth"].detach(), mask)
             self.depth_net.update_depth_range(range_depth, mask)
         if weights.patch > 0:
-            terms["patch"] = self.photometric_term(batch, outputs, poses, photometric_poses, cv_trusted)
+            terms["patch"] = self.photometric_term(
+                batch, outputs, poses, photometric_poses, cv_trusted, usable
+            )
         if weights.smoothness > 0:
             target = batch["images"][:, 0]
             scales = self.depth_net.scales  # averaged over the scales, as the photometric term (Monodepth2)
@@ -465,11 +471,9 @@ class MultiFrameDepthModel(nn.Module):
         if weights.scale_band > 0:
             terms["scale_band"] = scale_band_loss(outputs["depth"], self.settings.scale_band_mm, mask)
         if weights.illumination > 0:
-            target, lit = batch["images"][:, 0], mask
-            if self.settings.specular_threshold > 0:
-                lit = mask * ~specular_mask(target, self.settings.specular_threshold)
+            lit = mask if usable is None else mask * usable[:, 0]
             terms["illumination"] = illumination_decline_loss(
-                target,
+                batch["images"][:, 0],
                 outputs["depth"],
                 batch["K"],
                 self.settings.illumination_gamma,
