@@ -439,7 +439,9 @@ class MultiFrameDepthModel(nn.Module):
         outputs = self.depth_net(target_aug, sources, src_from_tgt, K, src_valid, zero_cv)
         photometric_poses, fitted, trusted = self.photometric_poses(batch, outputs, poses)
         terms = {}
-        usable = self.off_highlights(batch["images"])  # once: the photometric and shading terms share it
+        usable = None  # off the highlights, once: the photometric and shading terms share it
+        if weights.patch > 0 or weights.illumination > 0:
+            usable = self.off_highlights(batch["images"])
         teacher_depth = cv_trusted = None
         if weights.cross_teaching > 0:
             if teacher is None:
