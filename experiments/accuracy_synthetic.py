@@ -6,7 +6,9 @@ Held-out sequences (``geometry.synthetic.HELD_OUT_SEEDS``, lumen and surface alt
 test frames (the paper's convention: the target and V - 1 cached earlier frames, chosen by ``--lookup`` as
 ``learning.inference.StreamingDepth``: a frame step, or ``parallax``); V = 1 is single-frame use with an empty
 cost volume. Each V is scored on the frames that have V - 1 earlier frames, and the teacher and constant
-depth on those same frames. Metrics follow ``hybrid.evaluation`` (per-frame median scaling,
+depth on those same frames. With V = 1 and 2 both swept, each V = 1 row is also scored on V = 2's frames
+(``on_v2_frames``), so that V = 1 against V = 2 compares the same frames (the summary's
+``v1_worse_than_v2_same_frames``). Metrics follow ``hybrid.evaluation`` (per-frame median scaling,
 1e-3 < gt < 150 mm, clamp, 95% CIs over frames); constant depth predicts one value everywhere.
 
     python -m experiments.accuracy_synthetic CKPT [--teacher TEACHER_CKPT] [--views 1,2,3,4,5,10]
@@ -118,6 +120,9 @@ def main(argv: list[str] | None = None) -> dict:
         entries.append(("constant", 1))
         for name, v_model in entries:
             row = {"V": v, "model": name, "all": score(name, v_model, v)}
+            if v == 1 and 2 in args.views:
+                # V = 1 alone also holds each sequence's first frame; this pairs it with V = 2's frames
+                row["on_v2_frames"] = score(name, v_model, 2)
             for scene in SCENES:
                 if scene in scenes:
                     row[scene] = score(name, v_model, v, scene)
@@ -136,6 +141,9 @@ def main(argv: list[str] | None = None) -> dict:
         "frames": {k: str(r["all"]["n_frames"]) for k, r in zip(table, rows)},
     }
     print(format_table(table, ("abs_rel", "sq_rel", "rmse", "a1"), extra_columns=extra))
+    same = summary(rows).get("v1_worse_than_v2_same_frames")
+    if same is not None:
+        print(f"student: V = 1 against V = 2 on V = 2's frames: {100 * same:+.1f}% Abs Rel")
     report = {
         "checkpoint": str(args.checkpoint),
         "teacher": args.teacher,
@@ -155,12 +163,16 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def summary(rows: list[dict]) -> dict:
-    """The issue's three figures where the rows allow: V = 1 against V = 2, the student against its teacher
-    at V = 2, and V = 3 against V = 2 (Abs Rel, all frames; relative changes, positive = better)."""
+    """The issue's three figures where the rows allow: V = 1 against V = 2 (``v1_worse_than_v2``: each on its
+    own frames; ``..._same_frames``: both on V = 2's), the student against its teacher at V = 2, and V = 3
+    against V = 2 (Abs Rel over the frames of both families; relative changes, positive = better)."""
     ar = {(r["V"], r["model"]): r["all"]["abs_rel"]["mean"] for r in rows}
     out = {}
     if (1, "student") in ar and (2, "student") in ar:
         out["v1_worse_than_v2"] = ar[(1, "student")] / ar[(2, "student")] - 1
+        v1 = next(r for r in rows if (r["V"], r["model"]) == (1, "student"))
+        if "on_v2_frames" in v1:
+            out["v1_worse_than_v2_same_frames"] = v1["on_v2_frames"]["abs_rel"]["mean"] / ar[(2, "student")] - 1
     if (2, "student") in ar and (2, "teacher") in ar:
         out["student_better_than_teacher_v2"] = 1 - ar[(2, "student")] / ar[(2, "teacher")]
     if (2, "student") in ar and (3, "student") in ar:

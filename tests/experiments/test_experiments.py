@@ -82,6 +82,22 @@ def test_accuracy_synthetic(checkpoints, tmp_path):
     assert "v1_worse_than_v2" not in report["summary"]  # no V = 2 row
 
 
+def test_accuracy_synthetic_v1_on_v2_frames(checkpoints, tmp_path):
+    """V = 1 is also scored on V = 2's frames, so the V = 1 vs V = 2 figure compares the same frames."""
+    student, teacher = checkpoints
+    args = [str(student), "--teacher", str(teacher), "--sequences", "2", "--frames", "3", "--views", "1,2"]
+    report = accuracy_synthetic.main(args + ["--out", str(tmp_path / "acc.json"), "--threads", "1"])
+    rows = {(r["V"], r["model"]): r for r in report["rows"]}
+    assert rows[(1, "student")]["all"]["n_frames"] == 6 and rows[(1, "student")]["on_v2_frames"]["n_frames"] == 4
+    assert "on_v2_frames" not in rows[(2, "student")]
+    # the single-frame teacher on V = 2's frames is its V = 2 row exactly; on all frames it differs
+    assert rows[(1, "teacher")]["on_v2_frames"] == rows[(2, "teacher")]["all"]
+    assert rows[(1, "teacher")]["all"] != rows[(2, "teacher")]["all"]
+    v1 = rows[(1, "student")]["on_v2_frames"]["abs_rel"]["mean"]
+    v2 = rows[(2, "student")]["all"]["abs_rel"]["mean"]
+    assert report["summary"]["v1_worse_than_v2_same_frames"] == pytest.approx(v1 / v2 - 1)
+
+
 def test_accuracy_synthetic_parallax_lookup(checkpoints, tmp_path):
     student, _ = checkpoints
     out = tmp_path / "acc.json"
