@@ -172,7 +172,9 @@ def summary(rows: list[dict]) -> dict:
         out["v1_worse_than_v2"] = ar[(1, "student")] / ar[(2, "student")] - 1
         v1 = next(r for r in rows if (r["V"], r["model"]) == (1, "student"))
         if "on_v2_frames" in v1:
-            out["v1_worse_than_v2_same_frames"] = v1["on_v2_frames"]["abs_rel"]["mean"] / ar[(2, "student")] - 1
+            out["v1_worse_than_v2_same_frames"] = (
+                v1["on_v2_frames"]["abs_rel"]["mean"] / ar[(2, "student")] - 1
+            )
     if (2, "student") in ar and (2, "teacher") in ar:
         out["student_better_than_teacher_v2"] = 1 - ar[(2, "student")] / ar[(2, "teacher")]
     if (2, "student") in ar and (3, "student") in ar:

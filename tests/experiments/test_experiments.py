@@ -88,7 +88,9 @@ def test_accuracy_synthetic_v1_on_v2_frames(checkpoints, tmp_path):
     args = [str(student), "--teacher", str(teacher), "--sequences", "2", "--frames", "3", "--views", "1,2"]
     report = accuracy_synthetic.main(args + ["--out", str(tmp_path / "acc.json"), "--threads", "1"])
     rows = {(r["V"], r["model"]): r for r in report["rows"]}
-    assert rows[(1, "student")]["all"]["n_frames"] == 6 and rows[(1, "student")]["on_v2_frames"]["n_frames"] == 4
+    assert (
+        rows[(1, "student")]["all"]["n_frames"] == 6 and rows[(1, "student")]["on_v2_frames"]["n_frames"] == 4
+    )
     assert "on_v2_frames" not in rows[(2, "student")]
     # the single-frame teacher on V = 2's frames is its V = 2 row exactly; on all frames it differs
     assert rows[(1, "teacher")]["on_v2_frames"] == rows[(2, "teacher")]["all"]
