@@ -131,6 +131,9 @@ class DataConfig:
     zero_cv_prob: float = 0.25  # ManyDepth: cost volume zeroed
     color_aug: bool = True
     frame_step_max: int = 1  # frames t-k, t, t+k with k drawn from 1..frame_step_max (more parallax)
+    # > 0: k chosen by baseline instead: the smallest whose lookup frame the translation moves at least this
+    # many input pixels (classical two-view estimate), else the largest (hybrid.data.samples.TripletDataset).
+    min_parallax: float = 0.0
     # Synthetic training data rendered on the fly when --data names "synthetic[:scene]" (hybrid.data.sources).
     synth_frames: int = 40
     synth_sequences: int = 4
@@ -246,7 +249,9 @@ def _smoke() -> TrainConfig:
     cfg.data = DataConfig(width=64, height=64, synth_frames=8, synth_sequences=1)
     cfg.model = ModelConfig(num_bins=16, num_keypoints=64)
     cfg.loss = LossConfig(scale_band=0.1)
-    cfg.optim = OptimConfig(lr=1e-3, batch_size=2, epochs=1000, max_steps=10, lr_step_epochs=1000)
+    # The student's lr is 3e-4: at 1e-3 its PoseNet could leave every keypoint out of view within ten steps
+    # (a patch loss of 0: the loss drops keypoints that no source sees), in 2 of 4 seeds measured.
+    cfg.optim = OptimConfig(lr=3e-4, batch_size=2, epochs=1000, max_steps=10, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(flow_max_steps=3, depth_max_steps=3, lr=1e-3, batch_size=2, scale_band=0.1)
     cfg.log_every, cfg.checkpoint_every, cfg.keep_last = 1, 5, 0
     return cfg
@@ -480,6 +485,15 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         )
     if cfg.data.frame_step_max < 1 or cfg.teacher.frame_step_max < 1:
         raise ConfigError(f"{source}: data.frame_step_max and teacher.frame_step_max must be >= 1")
+    if cfg.data.min_parallax < 0:
+        raise ConfigError(
+            f"{source}: data.min_parallax is in pixels, >= 0 (0 = a random step), got {cfg.data.min_parallax}"
+        )
+    if cfg.data.min_parallax > 0 and max(cfg.data.frame_step_max, cfg.teacher.frame_step_max) == 1:
+        raise ConfigError(
+            f"{source}: data.min_parallax chooses among frame steps 1..data.frame_step_max (or "
+            "teacher.frame_step_max); with both at 1 there is nothing to choose"
+        )
     if cfg.optim.batch_size < 1:
         raise ConfigError(f"{source}: optim.batch_size must be >= 1")
 

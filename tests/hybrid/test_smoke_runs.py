@@ -1,27 +1,37 @@
 """The two smoke training runs through the command line: their first steps' losses are pinned, and what each
 run must show is checked on the same run (one training per run keeps the suite short).
 
-- ``smoke``: the preset as it is. Besides the pin: the run folder's files, the patch loss falls over the
-  run, and the trained weights stay usable on a fixed batch (ten steps at lr 1e-3 are few: on the realistic
-  renders they do not yet beat the initialisation there).
+- ``smoke``: the preset as it is. Besides the pin: the run folder's files, the trained weights stay usable
+  on a fixed batch (most keypoints in view, finite error), and they go on learning: a few more steps on that
+  one batch lower its training objective. (Ten steps of batch 2 are too few for their own logged losses, or
+  the weights against the initialisation, to show learning on every platform: measured, both went either
+  way between seeds.)
 - ``smoke_with_cpu_departures``: the smoke preset with the ``cpu`` preset's departures from the paper
   (classical two-view poses in teacher and student, fitted length, pose prior, wider frame steps, PoseNet
   from the teacher, cross-teaching 0.5, highlights left out, the shading term with a free gamma): the
   end-to-end test of those options. Besides the pin: the
   student's PoseNet started from the teacher's and moved little from it.
 
-The pin: every logged term of every step (teacher flow, teacher depth, student) equals the value recorded
-before the restructuring of issue 10; a change of what a step computes fails here. Record anew only for a
-change of behaviour that is meant, and say so in the commit:
+The pin: every logged term of every step (teacher flow, teacher depth, student) equals the value recorded;
+a change of what a step computes fails here. Record anew only for a change of behaviour that is meant, and
+say so in the commit:
 
     PIN_LOSSES_WRITE=1 OMP_NUM_THREADS=1 python -m pytest tests/hybrid/test_smoke_runs.py
+
+The whole run is pinned only on the platform that recorded it (CPU model, torch and its CPU kernels, numpy,
+OpenCV, Kornia; ``_platform`` in the file): from the second step on, Adam turns the last bits of a gradient
+into the sign of a whole step, so another platform's runs part from the pin by percents within a few steps
+(measured: 0.4% at the flow stage's second step, 2x by the student's fifth). Elsewhere the first step (the
+same initial weights and data) and the logged stages, steps and terms are compared, with a warning.
 """
 
 import json
 import os
+import platform
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -31,7 +41,7 @@ from hybrid.checkpoint import load_checkpoint
 from hybrid.config import make_config
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
-from hybrid.models import build_student
+from hybrid.models import build_student, build_teacher, loss_weights
 from learning.patchmatch import patch_photometric_loss
 
 REPO = Path(__file__).resolve().parents[2]
@@ -90,20 +100,57 @@ def _train(run_dir: Path, extra: list[str]) -> None:
     assert time.perf_counter() - t0 < 300, "a smoke run took over 5 minutes"
 
 
+def _platform() -> str:
+    """What the pinned trajectory depends on beyond the code: the CPU and the numerical libraries."""
+    import cv2
+    import kornia
+    import numpy
+
+    cpu = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        names = [
+            ln.split(":", 1)[1].strip()
+            for ln in cpuinfo.read_text().splitlines()
+            if ln.startswith("model name")
+        ]
+        cpu = names[0] if names else cpu
+    return (
+        f"{cpu} | torch {torch.__version__} ({torch.backends.cpu.get_cpu_capability()}) | numpy "
+        f"{numpy.__version__} | opencv {cv2.__version__} | kornia {kornia.__version__}"
+    )
+
+
 def _check_pinned(name: str, run_dir: Path) -> None:
     got = _logged(run_dir)
     if os.environ.get("PIN_LOSSES_WRITE") == "1":
         data = json.loads(PINNED.read_text()) if PINNED.exists() else {}
         data[name] = got
+        data["_platform"] = _platform()
         PINNED.parent.mkdir(exist_ok=True)
         PINNED.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
         pytest.skip(f"recorded {name} into {PINNED}")
-    want = json.loads(PINNED.read_text())[name]
+    pinned = json.loads(PINNED.read_text())
+    want = pinned[name]
     assert sorted(got) == sorted(want), "different stages or steps were logged"
     for key, terms in want.items():
         assert sorted(got[key]) == sorted(terms), (key, "different terms were logged")
-        for term, value in terms.items():
-            assert got[key][term] == pytest.approx(value, rel=2e-4, abs=1e-6), (key, term, got[key], terms)
+    compared = list(want)
+    if pinned.get("_platform") != _platform():
+        compared = [next(iter(got))]  # the first step: the same weights and data on any platform
+        warnings.warn(
+            f"{name}: recorded on '{pinned.get('_platform')}', running on '{_platform()}': only the first "
+            f"step's losses ({compared[0]}) are compared",
+            stacklevel=1,
+        )
+    for key in compared:
+        for term, value in want[key].items():
+            assert got[key][term] == pytest.approx(value, rel=2e-4, abs=1e-6), (
+                key,
+                term,
+                got[key],
+                want[key],
+            )
 
 
 def _patch_error(model, batch) -> torch.Tensor:
@@ -152,12 +199,25 @@ def _check_learns(run_dir: Path) -> None:
     with torch.no_grad():
         before, after = _patch_error(untrained, batch), _patch_error(trained, batch)
     # On the realistic renders (issue 13) ten steps at 64x64 no longer lower this error (0.196 -> 0.351
-    # measured): the trained weights must stay usable (most keypoints in view, finite error) and the
-    # optimised loss itself must fall over the run.
+    # measured): the trained weights must stay usable (most keypoints in view, finite error).
     assert torch.isfinite(after) and after < 3 * before, (float(before), float(after))
-    rows = [json.loads(ln) for ln in (run_dir / "log.jsonl").read_text().splitlines()]
-    student = [r["patch"] for r in rows if r["stage"].startswith("student")]
-    assert sum(student[-3:]) < 0.8 * sum(student[:3]), student
+    # ... and the losses, their gradients and the optimiser still connect: a few more steps on this one
+    # fixed batch (every sample, unaugmented) lower its training objective. Not monotonically: the auto-mask
+    # and the minimum over sources switch keypoints in and out, so the best step is compared.
+    teacher = build_teacher(cfg)
+    teacher.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "teacher.pt", kind="teacher")["model"])
+    teacher.eval()
+    weights = loss_weights(make_config("smoke", overrides=RUNS["smoke"][1::2]))
+    trained.train()
+    optimiser = torch.optim.Adam(trained.parameters(), lr=1e-4)
+    objective = []
+    for _ in range(8):
+        total, _, _ = trained.training_losses(batch, teacher, weights, update_range=False)
+        objective.append(float(total.detach()))
+        optimiser.zero_grad()
+        total.backward()
+        optimiser.step()
+    assert min(objective[1:]) < 0.98 * objective[0], objective
 
 
 def _check_pose_net_starts_from_the_teacher(run_dir: Path) -> None:
