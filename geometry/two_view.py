@@ -26,6 +26,7 @@ import torch.nn.functional as F
 __all__ = [
     "TwoViewPose",
     "relative_pose",
+    "translation_parallax",
     "DepthPose",
     "depth_relative_pose",
     "flow_correspondences",
@@ -215,6 +216,20 @@ def relative_pose(
     return TwoViewPose(
         out, ok, median_flow, ratio, p_a[keep].astype(np.float32), p_b[keep].astype(np.float32)
     )
+
+
+def translation_parallax(est: TwoViewPose, K: np.ndarray) -> float:
+    """How far the translation alone moves the pixels of ``est`` (a :func:`relative_pose` result): the median
+    over its correspondences of ``|x_b - pi(K R K^-1 x_a)|``, in pixels. The rotation moves every pixel
+    whatever its depth, so only this part of the flow tells depths apart (the parallax a plane sweep sees);
+    it is the raw median flow where no essential matrix was fitted (a pause: below ``min_flow``)."""
+    if len(est.points_a) == 0:
+        return float(est.median_flow)
+    K = np.asarray(K, dtype=np.float64)
+    H = K @ est.b_from_a[:3, :3] @ np.linalg.inv(K)  # the infinite homography: the flow of a pure rotation
+    a = np.concatenate([est.points_a, np.ones((len(est.points_a), 1))], axis=1) @ H.T
+    rotated = a[:, :2] / np.clip(a[:, 2:], 1e-9, None)
+    return float(np.median(np.linalg.norm(est.points_b - rotated, axis=1)))
 
 
 def prior_tensors(

@@ -12,7 +12,7 @@ from torch.utils.data import Dataset
 
 from geometry.keypoints import select_keypoints
 from geometry.photometric import specular_mask
-from geometry.two_view import prior_tensors, relative_pose
+from geometry.two_view import prior_tensors, relative_pose, translation_parallax
 from hybrid.data.sequence import Sequence
 from hybrid.data.sfm_anchor import SPARSE_POINTS, SfmAnchor
 from hybrid.errors import SequenceError
@@ -66,6 +66,11 @@ class TripletDataset(Dataset):
             (:func:`geometry.photometric.specular_mask` at this threshold, and ``select_keypoints``' border).
         frame_step_fixed: every sample uses the largest step that fits, ``frame_step_max`` inside the
             sequence (for probes that want one known step), instead of a random one.
+        min_parallax: > 0 chooses each sample's step by baseline instead of at random, as keyframe-based SLAM
+            picks frames: the smallest k in 1..frame_step_max whose lookup frame t-k is moved by the
+            translation at least this many pixels (at the network's input size; the median over the classical
+            two-view correspondences, :func:`geometry.two_view.translation_parallax`), else the largest that
+            fits. A pause then does not leave the cost volume without parallax. Cached per pair.
     """
 
     def __init__(
@@ -85,9 +90,12 @@ class TripletDataset(Dataset):
         frame_step_fixed: bool = False,
         ground_truth_poses: bool = False,
         specular_threshold: float = 0.0,
+        min_parallax: float = 0.0,
     ):
         if frame_step_max < 1:
             raise ValueError(f"frame_step_max must be >= 1, got {frame_step_max}")
+        if min_parallax < 0:
+            raise ValueError(f"min_parallax must be >= 0 pixels (0 = a random step), got {min_parallax}")
         if not sequences:
             raise SequenceError("no training sequences given")
         self.sequences = []
@@ -109,6 +117,8 @@ class TripletDataset(Dataset):
         self.seed = seed
         self.frame_step_max = frame_step_max
         self.frame_step_fixed = frame_step_fixed
+        self.min_parallax = float(min_parallax)
+        self._two_view_cache: dict = {}
         self.ground_truth_poses = ground_truth_poses
         self.pose_prior = pose_prior
         self._prior_cache: dict = {}
@@ -147,29 +157,47 @@ class TripletDataset(Dataset):
             self._cache[key] = im
         return im
 
-    def _prior(self, s: int, t: int, j: int, target, source, sample) -> tuple:
+    def _prior(self, s: int, t: int, j: int) -> tuple:
         """(src_from_tgt ``4,4``, valid, points ``2,N,2``, weights ``N``) of the pair, cached."""
         key = (s, t, j)
         anchor = self.sparse_anchors[s] if self.sparse_anchors is not None else None
         if key not in self._prior_cache and anchor is not None:
             self._prior_cache[key] = anchor.pose_entries(t, j, PRIOR_POINTS)
         if key not in self._prior_cache:
-            est = relative_pose(
-                target.permute(1, 2, 0).numpy(),
-                source.permute(1, 2, 0).numpy(),
-                sample["K"].numpy(),
-                mask=sample["mask"][0].numpy() > 0.5,
+            self._prior_cache[key] = prior_tensors(self._two_view(s, t, j), PRIOR_POINTS, trusted=j != t)
+        return self._prior_cache[key]
+
+    def _two_view(self, s: int, t: int, j: int):
+        """The classical two-view pose ``j_from_t`` of sequence ``s``'s frames (un-augmented), cached."""
+        key = (s, t, j)
+        if key not in self._two_view_cache:
+            seq = self.sequences[s]
+            self._two_view_cache[key] = relative_pose(
+                self._frame(s, t).permute(1, 2, 0).numpy(),
+                self._frame(s, j).permute(1, 2, 0).numpy(),
+                seq.K.astype(np.float32),  # as the sample carries it
+                mask=seq.mask,
                 max_points=PRIOR_POINTS,
             )
-            self._prior_cache[key] = prior_tensors(est, PRIOR_POINTS, trusted=j != t)
-        return self._prior_cache[key]
+        return self._two_view_cache[key]
+
+    def parallax(self, s: int, t: int, j: int) -> float:
+        """Pixels that the translation moves target ``t``'s correspondences in frame ``j`` (the median;
+        :func:`geometry.two_view.translation_parallax`) of sequence ``s``."""
+        return translation_parallax(self._two_view(s, t, j), self.sequences[s].K)
 
     def frame_step(self, i: int, t: int, length: int) -> int:
         """The frame step of sample ``i`` (target ``t`` of a ``length``-frame sequence) this epoch."""
         if self.frame_step_max == 1:
             return 1
+        widest = max(1, min(self.frame_step_max, t, length - 1 - t))
         if self.frame_step_fixed:
-            return max(1, min(self.frame_step_max, t, length - 1 - t))
+            return widest
+        if self.min_parallax > 0:  # the nearest lookup frame with enough baseline, else the widest
+            s = self.index[i][0]
+            return next(
+                (k for k in range(1, widest) if self.parallax(s, t, t - k) >= self.min_parallax), widest
+            )
         # Its own stream, so the other per-sample draws stay those of a step-1 dataset.
         k = int(np.random.default_rng([self.seed, self.epoch, i, 1]).integers(1, self.frame_step_max + 1))
         return max(1, min(k, t, length - 1 - t))
@@ -208,9 +236,7 @@ class TripletDataset(Dataset):
             "frame_step": torch.tensor(step),
         }
         if self.pose_prior:
-            priors = [
-                self._prior(s, t, t + self.offsets[f] * step, images[0], images[f], sample) for f in (1, 2)
-            ]
+            priors = [self._prior(s, t, t + self.offsets[f] * step) for f in (1, 2)]
             sample["pose_prior"] = torch.stack([p[0] for p in priors])
             sample["pose_prior_valid"] = torch.tensor([p[1] for p in priors])
             sample["pose_prior_points"] = torch.stack([p[2] for p in priors])

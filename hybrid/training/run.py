@@ -201,6 +201,7 @@ def build_dataset(sequences: list, cfg: TrainConfig) -> TripletDataset:
         num_keypoints=cfg.model.num_keypoints if cfg.model.patch != "pixel" else 0,
         seed=cfg.seed,
         frame_step_max=cfg.data.frame_step_max,
+        min_parallax=cfg.data.min_parallax,
         pose_prior=cfg.loss.pose_prior > 0,
         specular_threshold=cfg.loss.specular_threshold,
     )

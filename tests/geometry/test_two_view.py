@@ -12,9 +12,11 @@ from geometry.camera import pixel_grid
 from geometry.synthetic import render_sequence
 from geometry.trajectory import rotation_angle
 from geometry.two_view import (
+    TwoViewPose,
     fit_translation_length,
     fitted_priors,
     relative_pose,
+    translation_parallax,
     with_translation_length,
 )
 
@@ -55,6 +57,38 @@ def test_a_still_camera_is_not_trusted():
     est = relative_pose(seq.images[0], seq.images[0], seq.K)
     assert not est.ok and est.median_flow < 1e-3
     np.testing.assert_array_equal(est.b_from_a, np.eye(4))
+
+
+def test_translation_parallax_removes_the_rotation_and_keeps_the_translation():
+    K = np.array([[100.0, 0, 64], [0, 100, 48], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([10, 10], [118, 86], (200, 2))
+    depth = rng.uniform(20, 60, 200)
+    X = depth[:, None] * (np.concatenate([xy, np.ones((200, 1))], 1) @ np.linalg.inv(K).T)
+    angle = math.radians(3.0)
+    R = np.array([[math.cos(angle), 0, math.sin(angle)], [0, 1, 0], [-math.sin(angle), 0, math.cos(angle)]])
+
+    def project(P):
+        p = P @ K.T
+        return p[:, :2] / p[:, 2:]
+
+    b_from_a = np.eye(4)
+    b_from_a[:3, :3] = R
+    # A pure rotation moves every pixel about 5 px here, yet none of it is parallax
+    rotated = TwoViewPose(
+        b_from_a, True, 5.0, 1.0, xy.astype(np.float32), project(X @ R.T).astype(np.float32)
+    )
+    assert np.median(np.linalg.norm(rotated.points_b - xy, axis=1)) > 4
+    assert translation_parallax(rotated, K) < 1e-3
+    # With a sideways step t the parallax is the pixels the step adds to the rotation's flow, by hand
+    t = np.array([1.5, 0.0, 0.0])
+    moved = X @ R.T + t
+    b_from_a[:3, 3] = t / np.linalg.norm(t)  # the estimate's unit direction: the parallax needs no length
+    est = TwoViewPose(b_from_a, True, 5.0, 1.0, xy.astype(np.float32), project(moved).astype(np.float32))
+    expected = np.median(np.linalg.norm(project(moved) - project(X @ R.T), axis=1))
+    assert translation_parallax(est, K) == pytest.approx(expected, rel=1e-4) and expected > 2
+    # A pause has no correspondences: its raw median flow stands for the parallax
+    assert translation_parallax(TwoViewPose(np.eye(4), False, 0.3, 0.0), K) == 0.3
 
 
 def test_direction_convention_is_b_from_a():

@@ -192,6 +192,8 @@ def test_toml_round_trip():
         ("data.width=100", "multiples of 32"),
         ("lossweights", "key=value"),
         ("data.frame_step_max=0", "frame_step_max"),
+        ("data.min_parallax=-0.5", "data.min_parallax is in pixels"),
+        ("data.min_parallax=1", "nothing to choose"),  # the smoke preset steps 1 frame in both stages
         ("loss.scale_band_mm=(80, 20)", "scale_band_mm"),
     ],
 )

@@ -99,3 +99,20 @@ def test_keypoints_keep_off_specular_highlights():
         kp = ds[1]["keypoints_xy"][ds[1]["keypoints_valid"]]
         near.append(int(((kp - torch.tensor([21.5, 31.5])).abs().amax(-1) < 4).sum()))
     assert near[0] > 0 and near[1] == 0  # the glint's edges attract keypoints unless they are kept off
+
+
+def test_min_parallax_picks_the_nearest_lookup_frame_with_enough_baseline():
+    """A pause (t-1 repeats the target) makes the step by baseline skip to t-2; where the camera moves, t-1."""
+    r = render_sequence(scene="lumen", frames=13, size=(128, 96), seed=1000)
+    images = r.images[[0, 2, 4, 6, 6, 8, 10, 12]]  # frame 4 repeats frame 3: a pause before target 4
+    seq = Sequence(images=images, K=r.K, name="a pause")
+    ds = TripletDataset([seq], 128, 96, num_keypoints=0, frame_step_max=3, min_parallax=0.3)
+    assert ds.parallax(0, 4, 3) < 0.05 < 0.3 < ds.parallax(0, 4, 2)
+    step = {t: ds.frame_step(i, t, len(seq)) for i, (_, t) in enumerate(ds.index)}
+    assert step[4] == 2 and ds[ds.index.index((0, 4))]["frame_step"] == 2
+    assert ds.parallax(0, 5, 4) >= 0.3 and step[5] == 1
+    assert step[1] == 1 and step[6] == 1  # no wider step fits at the ends
+    ds.set_epoch(3)  # chosen by baseline, not drawn: the same every epoch
+    assert {t: ds.frame_step(i, t, len(seq)) for i, (_, t) in enumerate(ds.index)} == step
+    with pytest.raises(ValueError, match="min_parallax"):
+        TripletDataset([seq], 128, 96, min_parallax=-1)
