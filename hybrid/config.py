@@ -216,8 +216,9 @@ def _cpu() -> TrainConfig:
         cost_normalisation="standardise",
     )
     # Not in the paper: specular highlights left out of the photometric terms, and the shading under the
-    # endoscope's own light as a depth cue with its gamma free in 1.0-2.2 (docs/multi_frame.md 3d, 3e: with
-    # a fixed gamma of 2.2 the term exaggerated the surfaces' depth; free, both families gain).
+    # endoscope's own light as a depth cue with its gamma free in 1.4-2.2 (docs/multi_frame.md 3d, 3e, 3i:
+    # with a fixed gamma of 2.2 the term exaggerated the surfaces' depth; free down to 1.0 it flattened the
+    # lumen's; from 1.4 both networks scored 5-9% better than from 1.0 over two seeds).
     cfg.loss = LossConfig(
         scale_band=0.1,
         pose_prior=1.0,
@@ -225,7 +226,7 @@ def _cpu() -> TrainConfig:
         cross_teaching=0.5,
         specular_threshold=0.9,
         illumination=0.05,
-        illumination_gamma_min=1.0,
+        illumination_gamma_min=1.4,
     )
     cfg.optim = OptimConfig(lr=2e-4, batch_size=4, epochs=1000, max_steps=1000, lr_step_epochs=1000)
     cfg.teacher = TeacherConfig(

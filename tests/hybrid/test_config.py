@@ -65,6 +65,7 @@ PAPER = {
         "zero_cv_prob": 0.25,
         "color_aug": True,
         "frame_step_max": 1,
+        "min_parallax": 0.0,  # the paper's t-1 lookup, not chosen by baseline
         "synth_frames": 40,
         "synth_sequences": 4,
     },
@@ -133,9 +134,9 @@ def test_cpu_and_smoke_presets_differ_from_the_paper_only_where_said():
     m = cpu.model
     assert (m.matching, m.cost_aggregation, m.cost_normalisation) == ("gradients", 7, "standardise")
     assert m.matching_stride == 4 and not cpu.loss.consistency_mask and m.range_source == "student"
-    # docs/multi_frame.md 3d, 3e: highlights left out, the shading term with a free gamma, in both stages
+    # docs/multi_frame.md 3d, 3e, 3i: highlights left out, the shading term with a free gamma, both stages
     assert cpu.loss.specular_threshold == 0.9 and cpu.loss.illumination == cpu.teacher.illumination == 0.05
-    assert (cpu.loss.illumination_gamma, cpu.loss.illumination_gamma_min) == (2.2, 1.0)
+    assert (cpu.loss.illumination_gamma, cpu.loss.illumination_gamma_min) == (2.2, 1.4)
     assert cpu.loss.light_falloff == 0.0  # measured, moved nothing, not in the preset
 
 
