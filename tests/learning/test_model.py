@@ -365,7 +365,7 @@ def test_the_patch_mean_leaves_out_keypoints_that_no_source_sees():
     assert not counted[0, :16].any() and counted[0, 16:].all()
     keep = counted & (per < ident)
     assert keep.any()
-    assert float(got.detach()) == pytest.approx(float(per[keep].mean()), rel=1e-5)
+    assert float(got.detach()) == pytest.approx(float(per[keep].mean().detach()), rel=1e-5)
     # inside a region (the consistency mask's trusted pixels) only the keypoints there count
     region = torch.zeros(B, 1, H, W, dtype=torch.bool)
     region[..., 72:] = True
