@@ -372,7 +372,7 @@ def test_the_patch_mean_leaves_out_keypoints_that_no_source_sees():
     inside = model.photometric_term(batch, outputs, {}, src_from_tgt=pose, region=region)
     there = keep & (batch["keypoints_xy"][..., 0] >= 71.5)
     assert there.any() and there.sum() < keep.sum()
-    assert float(inside.detach()) == pytest.approx(float(per[there].mean()), rel=1e-5)
+    assert float(inside.detach()) == pytest.approx(float(per[there].mean().detach()), rel=1e-5)
 
 
 def _plane_views(translation: tuple[float, float, float], brightest: float):
