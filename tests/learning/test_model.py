@@ -404,7 +404,7 @@ def test_light_falloff_lets_the_photometric_term_match_a_camera_that_carries_its
     terms = {}
     for light in (0.0, 1.0):
         model = MultiFrameDepthModel(ModelSettings(num_bins=8, patch=patch, light_falloff=light)).eval()
-        terms[light] = float(model.photometric_term(batch, outputs, {}, src_from_tgt=poses))
+        terms[light] = float(model.photometric_term(batch, outputs, {}, src_from_tgt=poses).detach())
     assert terms[1.0] < 0.3 * terms[0.0]
 
 
