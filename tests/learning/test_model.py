@@ -427,7 +427,7 @@ def test_specular_threshold_keeps_glints_out_of_the_photometric_term(patch):
         batch["keypoints_xy"], batch["keypoints_valid"] = select_keypoints(images[0], 64, mask=usable)
         settings = ModelSettings(num_bins=8, patch=patch, specular_threshold=threshold)
         model = MultiFrameDepthModel(settings).eval()
-        return float(model.photometric_term(batch, outputs, {}, src_from_tgt=poses))
+        return float(model.photometric_term(batch, outputs, {}, src_from_tgt=poses).detach())
 
     clean, masked, counted = term((target, source), 0.9), term(glinting, 0.9), term(glinting, 0.0)
     assert masked == pytest.approx(clean, abs=2e-3)
