@@ -141,7 +141,8 @@ def main(argv: list[str] | None = None) -> dict:
         "frames": {k: str(r["all"]["n_frames"]) for k, r in zip(table, rows)},
     }
     print(format_table(table, ("abs_rel", "sq_rel", "rmse", "a1"), extra_columns=extra))
-    same = summary(rows).get("v1_worse_than_v2_same_frames")
+    figures = summary(rows)
+    same = figures.get("v1_worse_than_v2_same_frames")
     if same is not None:
         print(f"student: V = 1 against V = 2 on V = 2's frames: {100 * same:+.1f}% Abs Rel")
     report = {
@@ -155,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
         "seeds": seeds,
         "size": list(size),
         "rows": rows,
-        "summary": summary(rows),
+        "summary": figures,
     }
     write_json(args.out, report)
     print(f"wrote {args.out}")

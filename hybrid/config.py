@@ -218,7 +218,7 @@ def _cpu() -> TrainConfig:
     # Not in the paper: specular highlights left out of the photometric terms, and the shading under the
     # endoscope's own light as a depth cue with its gamma free in 1.4-2.2 (docs/multi_frame.md 3d, 3e, 3i:
     # with a fixed gamma of 2.2 the term exaggerated the surfaces' depth; free down to 1.0 it flattened the
-    # lumen's; from 1.4 both networks scored 5-9% better than from 1.0 over two seeds).
+    # lumen's; from 1.4 both networks did better on average over two seeds on one machine, not in each).
     cfg.loss = LossConfig(
         scale_band=0.1,
         pose_prior=1.0,

@@ -41,7 +41,7 @@ from hybrid.checkpoint import load_checkpoint
 from hybrid.config import make_config
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
-from hybrid.models import build_student, build_teacher, loss_weights
+from hybrid.models import build_student, load_teacher, loss_weights
 from learning.patchmatch import patch_photometric_loss
 
 REPO = Path(__file__).resolve().parents[2]
@@ -204,9 +204,7 @@ def _check_learns(run_dir: Path) -> None:
     # ... and the losses, their gradients and the optimiser still connect: a few more steps on this one
     # fixed batch (every sample, unaugmented) lower its training objective. Not monotonically: the auto-mask
     # and the minimum over sources switch keypoints in and out, so the best step is compared.
-    teacher = build_teacher(cfg)
-    teacher.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "teacher.pt", kind="teacher")["model"])
-    teacher.eval()
+    teacher = load_teacher(run_dir / "checkpoints" / "teacher.pt", cfg)
     weights = loss_weights(make_config("smoke", overrides=RUNS["smoke"][1::2]))
     trained.train()
     optimiser = torch.optim.Adam(trained.parameters(), lr=1e-4)
