@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 JOBS   ?= 2
 DEMO_OUT ?= demo_out
 
-.PHONY: install demo test test-fast lint format bench clean
+.PHONY: install demo test test-fast lint format bench weights clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,9 +17,14 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-## make demo: the main job on the embedded default data (a synthetic endoscopy sequence)
+## make demo: the main job on the embedded default data (a synthetic endoscopy sequence, the shipped weights)
 demo: $(STAMP)
-	$(BIN)/python -m hybrid.demo --out $(DEMO_OUT) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(BIN)/python -m hybrid.demo --out $(DEMO_OUT) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(TRAIN_STEPS),--train-steps $(TRAIN_STEPS))
+
+## make weights: retrain the cpu preset from scratch and re-ship hybrid/weights/ (default.pt, its card, figures)
+WEIGHTS_RUN ?= runs/default
+weights: $(STAMP)
+	$(BIN)/python -m experiments.default_weights --run $(WEIGHTS_RUN)
 
 ## make test: the whole test suite (notebooks included); CI runs exactly this
 test: $(STAMP)

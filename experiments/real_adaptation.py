@@ -51,6 +51,8 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...], tuple[float, float] | None]] = {
     "sfm_pose_only": ("teacher", PAPER_LOSSES, (1.0, 0.0)),
     "sfm_depth_only": ("teacher", PAPER_LOSSES, (0.0, 1.0)),
     "sfm_self_anchor": ("self", PAPER_LOSSES, (1.0, 1.0)),
+    # what --adapt did without a teacher before the default weights shipped: no cross-teaching at all
+    "sfm_no_anchor": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0"), (1.0, 1.0)),
     "sfm_depth5": ("teacher", PAPER_LOSSES, (1.0, 5.0)),
     "sfm_pose5": ("teacher", PAPER_LOSSES, (5.0, 1.0)),
     "sfm_cross_teaching_0.1": ("teacher", (*PAPER_LOSSES, "loss.cross_teaching=0.1"), (1.0, 1.0)),

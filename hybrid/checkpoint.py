@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 from pathlib import Path
@@ -18,9 +19,15 @@ __all__ = [
     "load_checkpoint",
     "load_state_strict",
     "prune_checkpoints",
+    "file_sha256",
+    "HALF_PRECISION",
+    "float32_state",
 ]
 
 FORMAT_VERSION = 1
+# ``weights_dtype`` of a checkpoint whose learned parameters are stored as float16 (the shipped default
+# weights, half the size); its buffers (batch-norm statistics, the depth range) stay float32.
+HALF_PRECISION = "float16"
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
@@ -76,3 +83,18 @@ def prune_checkpoints(folder: str | os.PathLike, prefix: str, keep_last: int) ->
     )
     for _, p in found[: max(0, len(found) - keep_last)]:
         p.unlink(missing_ok=True)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, as hex (how outputs name the weights they used)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def float32_state(ckpt: dict) -> dict:
+    """The checkpoint's ``model`` state with every floating tensor as float32 (a float16 file is read back
+    exactly: each float16 value is a float32 value)."""
+    return {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()}

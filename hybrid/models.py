@@ -16,7 +16,14 @@ from pathlib import Path
 
 import torch
 
-from hybrid.checkpoint import load_checkpoint, load_state_strict
+from hybrid.checkpoint import (
+    HALF_PRECISION,
+    file_sha256,
+    float32_state,
+    load_checkpoint,
+    load_state_strict,
+    save_checkpoint,
+)
 from hybrid.config import TEACHER_WEIGHTS, TrainConfig, config_from_dict, config_to_dict, make_config
 from hybrid.errors import CheckpointError, ConfigError, DeviceError
 from learning.inference import SingleFrameModel
@@ -33,6 +40,9 @@ __all__ = [
     "build_student",
     "build_teacher",
     "default_weights_path",
+    "default_card_path",
+    "pack_student_weights",
+    "weights_identity",
     "load_model",
     "load_student",
     "load_teacher",
@@ -54,6 +64,28 @@ UNTRAINED_WARNING = (
 def default_weights_path() -> Path:
     """Where the package's default student weights would be (package data ``hybrid/weights/default.pt``)."""
     return Path(str(resources.files("hybrid").joinpath("weights", "default.pt")))
+
+
+def default_card_path() -> Path:
+    """The model card of the default weights (``hybrid/weights/MODEL_CARD.md``)."""
+    return default_weights_path().with_name("MODEL_CARD.md")
+
+
+_SHA_CACHE: dict[tuple[str, int, int], str] = {}
+
+
+def weights_identity(path: str | os.PathLike, source: str) -> dict:
+    """What names a weights file in an output: its sha256, and for the default weights their model card."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _SHA_CACHE:
+        _SHA_CACHE[key] = file_sha256(path)
+    card = default_card_path() if source == "default" else None
+    return {
+        "sha256": _SHA_CACHE[key],
+        "model_card": str(card) if card is not None and card.is_file() else None,
+    }
 
 
 def pick_device(name: str | None, local_rank: int = 0) -> torch.device:
@@ -146,7 +178,7 @@ def load_teacher(path: str | os.PathLike, cfg: TrainConfig, device: torch.device
     path = Path(path)
     ckpt = load_checkpoint(path, kind="teacher")
     teacher = build_teacher(cfg)
-    load_state_strict(teacher, ckpt["model"], path)
+    load_state_strict(teacher, float32_state(ckpt), path)
     return teacher.to(device).freeze()
 
 
@@ -164,6 +196,8 @@ class LoadedModel:
     checkpoint: Path | None
     step: int | None = None
     kind: str = "student"
+    weights_dtype: str = "float32"  # as stored in the file (the model itself always runs in float32)
+    sha256: str | None = None  # of the weights file, when known before it lies at ``checkpoint``
 
     @property
     def untrained(self) -> bool:
@@ -183,7 +217,12 @@ class LoadedModel:
             "preset": self.cfg.preset,
             "config": config_to_dict(self.cfg),
             "seed": UNTRAINED_SEED if self.untrained else None,
+            "weights_dtype": None if self.untrained else self.weights_dtype,
         }
+        if self.sha256 is not None:
+            rec.update(sha256=self.sha256, model_card=None)
+        elif self.checkpoint is not None:
+            rec.update(weights_identity(self.checkpoint, self.source))
         if not self.single_frame:
             r = self.model.depth_net.cost_volume.depth_range
             rec["depth_range"] = [float(r.d_min), float(r.d_max)]
@@ -241,13 +280,19 @@ def load_model(
         model = build_student(cfg) if kind == "student" else build_teacher(cfg)
     except (ValueError, TypeError) as e:
         raise CheckpointError(f"{path}: cannot build the model its config describes: {e}") from None
-    load_state_strict(model, ckpt["model"], path)
+    load_state_strict(model, float32_state(ckpt), path)
     if kind == "teacher":
         model = SingleFrameModel(model.freeze())
     step = ckpt.get("step")
     logger.info("loaded %s (%s, step %s, preset %s)", path, kind, step, cfg.preset)
     return LoadedModel(
-        model.to(device).eval(), cfg, source, path.resolve(), None if step is None else int(step), kind
+        model.to(device).eval(),
+        cfg,
+        source,
+        path.resolve(),
+        None if step is None else int(step),
+        kind,
+        str(ckpt.get("weights_dtype", "float32")),
     )
 
 
@@ -266,3 +311,37 @@ def model_from_record(record: dict, device: torch.device | str = "cpu") -> Loade
         cfg = config_from_dict(record["config"], "model record")
         return _untrained(cfg, record.get("seed", UNTRAINED_SEED), torch.device(device))
     return load_model(record["checkpoint"], device)
+
+
+def pack_student_weights(
+    checkpoint: str | os.PathLike, dest: str | os.PathLike, provenance: dict | None = None
+) -> dict:
+    """Write ``checkpoint`` (a student's) as a weights-only file for shipping: its learned parameters in
+    float16 (half the size), its buffers (batch-norm statistics, the learned depth range) in float32, its
+    config, step and depth range, and ``provenance`` (command, commit, ...); atomically. Returns
+    ``{"sha256", "bytes", "parameters"}``. :func:`load_model` reads it back to float32."""
+    src = Path(checkpoint)
+    ckpt = load_checkpoint(src, kind="student")
+    cfg = _checkpoint_config(ckpt, src)
+    parameter_names = {name for name, _ in build_student(cfg).named_parameters()}
+    state = {
+        k: v.to(torch.float16) if k in parameter_names and v.is_floating_point() else v.clone()
+        for k, v in float32_state(ckpt).items()
+    }
+    payload = {
+        "kind": "student",
+        "stage": ckpt.get("stage"),
+        "step": ckpt.get("step"),
+        "epoch": ckpt.get("epoch"),
+        "config": ckpt["config"],
+        "depth_range": ckpt.get("depth_range"),
+        "model": state,
+        "weights_dtype": HALF_PRECISION,
+        "provenance": dict(provenance or {}),
+    }
+    out = save_checkpoint(dest, payload)
+    return {
+        "sha256": file_sha256(out),
+        "bytes": out.stat().st_size,
+        "parameters": int(sum(state[k].numel() for k in parameter_names)),
+    }

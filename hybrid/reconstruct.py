@@ -124,9 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--adapt-anchor",
         choices=ANCHORS,
-        default="teacher",
-        help="whom the adaptation's cross-teaching pulls toward: the run's teacher (the paper; default) or "
-        "self, the student as it was before adapting (no teacher checkpoint needed)",
+        default="auto",
+        help="whom the adaptation's cross-teaching pulls toward: the run's teacher (the paper), self (the "
+        "student as it was before adapting; no teacher checkpoint needed), or auto (default): the teacher "
+        "when --adapt-teacher names one or one lies beside the checkpoint, else self (the default weights "
+        "ship without a teacher)",
     )
     p.add_argument(
         "--adapt-set",

@@ -35,6 +35,7 @@ __all__ = [
     "SCENES",
     "TEXTURES",
     "HELD_OUT_SEEDS",
+    "TEST_SEEDS",
     "held_out_scene",
     "SyntheticSequence",
     "RenderedFrame",
@@ -70,6 +71,9 @@ __all__ = [
 #: Seeds of the held-out evaluation sequences (benchmarks, probes). Training renders seeds from 0
 #: (``cfg.seed + i`` for ``i < data.synth_sequences``), so these are never trained on.
 HELD_OUT_SEEDS = (1000, 1001, 1002, 1003)
+#: Seeds of the test sequences: never trained on and never used to choose a setting (the held-out seeds
+#: above are the validation set that chose the presets); final figures are reported on them, once.
+TEST_SEEDS = tuple(range(2000, 2008))
 
 
 def held_out_scene(i: int) -> str:

@@ -13,6 +13,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from hybrid.errors import EvaluationError
 from hybrid.evaluation.cloud import cloud_metrics
 from hybrid.evaluation.colmap import colmap_check
@@ -92,6 +94,14 @@ def evaluate(opts: EvaluateOptions) -> dict:
             opts.max_depth,
         )
         metrics.update(dense)
+        # The baseline a depth map must beat: one depth everywhere (after median scaling, the frame's median).
+        metrics["depth_constant"] = evaluate_depth(
+            (seq.depth(i) for i in range(n)),
+            (np.ones_like(rec.depth(i)) for i in range(n)),
+            None if seq.mask is None else (seq.mask for _ in range(n)),
+            opts.min_depth,
+            opts.max_depth,
+        )
     else:
         notes.append(
             f"dense depth metrics skipped: {opts.gt} has no dense depth maps (ground truth: "
@@ -171,6 +181,9 @@ def evaluate(opts: EvaluateOptions) -> dict:
         "refine": info["refine"],
         "num_frames": n,
         "model": info["model"]["source"],
+        "model_checkpoint": info["model"].get("checkpoint"),
+        "model_sha256": info["model"].get("sha256"),
+        "model_card": info["model"].get("model_card"),
     }
     metrics = to_json(metrics)
     figure = trajectory_comparison(rec, gt, colmap_poses)

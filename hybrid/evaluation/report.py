@@ -38,6 +38,12 @@ def add_metrics_section(rep: HtmlReport, m: dict, recon_dir: Path) -> None:
         f"Ground truth: {s.get('gt')} (units {s.get('gt_units')}); depth range ({s.get('min_depth')}, "
         f"{s.get('max_depth')}), per-frame median scaling."
     )
+    if s.get("model_sha256"):
+        rep.text(
+            f"Model: {s.get('model')} weights {s.get('model_checkpoint')} (sha256 {s['model_sha256']})"
+            + (f", model card {s['model_card']}" if s.get("model_card") else "")
+            + "."
+        )
     for note in m.get("notes", []):
         rep.text(note)
     keys = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -47,6 +53,11 @@ def add_metrics_section(rep: HtmlReport, m: dict, recon_dir: Path) -> None:
         depth_rows.append(
             ["dense depth, V = " + str(s.get("views")), m.get("n_frames")]
             + [c for k in keys for c in _ci(m.get(k))]
+        )
+    if "depth_constant" in m:
+        d = m["depth_constant"]
+        depth_rows.append(
+            ["constant depth, same frames", d.get("n_frames")] + [c for k in keys for c in _ci(d.get(k))]
         )
     for row in m.get("sweep", {}).get("results", []):
         depth_rows.append(

@@ -80,6 +80,9 @@ def format_metrics(m: dict) -> str:
     if "abs_rel" in m:
         name = f"ours V={s['views']} (all frames)"
         rows[name], frames[name] = m, str(m["n_frames"])
+    if "depth_constant" in m:
+        name = "  constant depth, same frames"
+        rows[name], frames[name] = m["depth_constant"], str(m["depth_constant"]["n_frames"])
     if "sfm_depth" in m:
         rows["at SfM points"], frames["at SfM points"] = m["sfm_depth"], str(m["sfm_depth"]["n_frames"])
     if "sfm_depth_constant" in m:

@@ -40,6 +40,7 @@ import torch
 from geometry.camera import write_tum
 from geometry.pointcloud import cloud_settings, fuse_depth_maps, write_ply
 from geometry.sfm import write_colmap_model
+from hybrid.checkpoint import file_sha256
 from hybrid.data.files import frame_signature
 from hybrid.data.readers import read_sequence
 from hybrid.data.sequence import Sequence
@@ -110,9 +111,8 @@ class ReconstructOptions:
     adapt: int | None = None  # fine-tune the student on this sequence for this many steps first (--adapt)
     adapt_teacher: Path | None = None  # the teacher for its cross-teaching (None: the run's own, if found)
     adapt_overrides: tuple[str, ...] | None = None  # config keys for the adaptation (None: ADAPT_OVERRIDES)
-    adapt_anchor: str = (
-        "teacher"  # cross-teaching toward the run's teacher, or "self" (the unadapted student)
-    )
+    # cross-teaching toward the run's teacher, "self" (the unadapted student), or "auto" (the teacher if found)
+    adapt_anchor: str = "auto"
     adapt_sfm: bool = True  # adapt toward the sequence's own COLMAP poses and sparse depths
     adapt_sfm_weights: tuple[float, float] = (1.0, 1.0)  # their loss weights: pose prior, sparse depth
     adapt_seed: int = 0  # the adaptation's sample order and augmentations
@@ -246,9 +246,23 @@ def _adapt(
         checkpoint=loaded.checkpoint,
         progress=opts.progress,
     )
-    summary = {**result.summary, "checkpoint": f"{ADAPT_DIR}/student.pt", "from": str(loaded.checkpoint)}
+    before = loaded.record()
+    summary = {
+        **result.summary,
+        "checkpoint": f"{ADAPT_DIR}/student.pt",
+        "from": str(loaded.checkpoint),
+        "from_sha256": before.get("sha256"),
+        "from_model_card": before.get("model_card"),
+    }
     final = (Path(out) / ADAPT_DIR / "student.pt").absolute()
-    adapted = replace(loaded, model=result.model, source="adapted", checkpoint=final)
+    adapted = replace(
+        loaded,
+        model=result.model,
+        source="adapted",
+        checkpoint=final,
+        weights_dtype="float32",
+        sha256=file_sha256(result.checkpoint),  # the file moves into place, bytes unchanged, at the end
+    )
     return adapted, summary
 
 

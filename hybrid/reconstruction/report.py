@@ -54,6 +54,8 @@ def build_report(recon_dir: str | os.PathLike) -> HtmlReport:
         ("network input (W x H)", "x".join(map(str, info["network_size"]))),
         ("crop (x0, y0, w, h)", ", ".join(map(str, info["crop"]))),
         ("model", model["source"] + (f": {model['checkpoint']}" if model.get("checkpoint") else "")),
+        *([("weights sha256", model["sha256"])] if model.get("sha256") else []),
+        *([("model card", model["model_card"])] if model.get("model_card") else []),
         ("test frames V (the target and V - 1 earlier frames)", info["num_sources"] + 1),
         (
             "pose-graph refinement",

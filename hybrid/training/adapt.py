@@ -83,17 +83,19 @@ class AdaptOptions:
     # classical two-view pose prior is off, since on a slow real camera it pulled depth and poses astray
     # (README, "Real endoscopy").
     overrides: tuple[str, ...] = ADAPT_OVERRIDES
-    # Whom cross-teaching pulls toward: "teacher" (the paper: the run's single-frame teacher) or "self" (the
+    # Whom cross-teaching pulls toward: "teacher" (the paper: the run's single-frame teacher), "self" (the
     # student as it was before adapting, single-frame, frozen: an anchor against drift, as in test-time
-    # adaptation; it needs no teacher checkpoint).
-    anchor: str = "teacher"
+    # adaptation; it needs no teacher checkpoint), or "auto": the teacher when one is given or found beside
+    # the checkpoint, else self (the shipped default weights come without a teacher; their model card
+    # compares the anchors).
+    anchor: str = "auto"
     # The sequence's own COLMAP reconstruction as pose prior and sparse depth targets (None of it on failure).
     sfm: bool = True
     sfm_pose_weight: float = 1.0  # loss.pose_prior with the SfM poses (also warps the photometric term)
     sfm_depth_weight: float = 1.0  # loss.sparse_depth
 
 
-ANCHORS = ("teacher", "self")
+ANCHORS = ("auto", "teacher", "self")
 
 
 class FrozenAnchor(nn.Module):
@@ -281,10 +283,19 @@ def adapt_student(
         )
     notes: list[str] = []
     teacher = None
-    if cfg.loss.cross_teaching > 0 and opts.anchor == "self":
+    anchor = opts.anchor
+    path = opts.teacher or (find_teacher(checkpoint) if checkpoint is not None else None)
+    if anchor == "auto":
+        anchor = "teacher" if path is not None else "self"
+        if cfg.loss.cross_teaching > 0 and path is None:
+            notes.append(
+                "no teacher given or found beside the checkpoint: cross-teaching pulls toward the "
+                "student as it was before adapting (--adapt-anchor self)"
+            )
+            logger.info(notes[-1])
+    if cfg.loss.cross_teaching > 0 and anchor == "self":
         pass  # built below, once the sequence's network-size K is known
     elif cfg.loss.cross_teaching > 0:
-        path = opts.teacher or (find_teacher(checkpoint) if checkpoint is not None else None)
         if path is None:
             notes.append(
                 "no teacher found beside the checkpoint (teacher.pt or the run's teacher_path.txt): "
@@ -305,7 +316,7 @@ def adapt_student(
         cfg, dataset, sfm = _with_sfm_anchor(cfg, seq, opts, out_dir / "_sfm", notes)
     else:
         dataset = build_dataset([seq], cfg)
-    if cfg.loss.cross_teaching > 0 and opts.anchor == "self":
+    if cfg.loss.cross_teaching > 0 and anchor == "self":
         teacher = FrozenAnchor(model, dataset.sequences[0].K).to(device)
         notes.append("cross-teaching toward the student as it was before adapting (anchor: self)")
     probe = probe_dataset(seq, cfg)
@@ -346,7 +357,7 @@ def adapt_student(
         "photometric_change": (after - before) / before if before > 0 else float("nan"),
         "seconds": time.perf_counter() - t0,
         "cross_teaching": cfg.loss.cross_teaching,
-        "anchor": opts.anchor if cfg.loss.cross_teaching > 0 else None,
+        "anchor": anchor if cfg.loss.cross_teaching > 0 else None,
         "sfm": sfm,
         "loss_weights": {name: getattr(cfg.loss, name) for name in TERM_NAMES},
         "notes": notes,

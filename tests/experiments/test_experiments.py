@@ -463,3 +463,57 @@ def test_student_oracle_poses_trains_a_student(checkpoints, tmp_path):
     args = ["--preset", "smoke", "--teacher", str(teacher), "--out", str(out), "--threads", "1"]
     student_oracle_poses.main([*args, "--set", "optim.max_steps=2", "--set", "data.synth_frames=6"])
     assert (out / "checkpoints" / "student.pt").is_file()
+
+
+@pytest.mark.slow
+def test_default_weights_packs_scores_and_writes_the_card(tmp_path):
+    from experiments import default_weights
+    from hybrid.checkpoint import file_sha256
+
+    cfg = make_config("smoke")  # the remake insists on the preset's exact config
+    torch.manual_seed(0)
+    student, teacher = build_student(cfg), build_teacher(cfg)
+    r = student.depth_net.cost_volume.depth_range
+    common = {"config": config_to_dict(cfg), "step": 3}
+    run_dir = tmp_path / "run"
+    save_checkpoint(
+        run_dir / "checkpoints" / "student.pt",
+        {
+            "kind": "student",
+            "model": student.state_dict(),
+            "depth_range": [float(r.d_min), float(r.d_max)],
+            **common,
+        },
+    )
+    save_checkpoint(
+        run_dir / "checkpoints" / "teacher.pt", {"kind": "teacher", "model": teacher.state_dict(), **common}
+    )
+    weights_dir = tmp_path / "weights"
+    args = ["--run", str(run_dir), "--weights-dir", str(weights_dir), "--preset", "smoke", "--quick"]
+    with pytest.raises(SystemExit, match="--trained-at"):  # a run made by hand must name its commit
+        default_weights.main(args + ["--threads", "1"])
+    figures = default_weights.main(args + ["--trained-at", "0123abc", "--threads", "1", "--adapt-seeds", "0"])
+    written = _written(weights_dir / "default.json")
+    assert (
+        written["weights"]["sha256"]
+        == file_sha256(weights_dir / "default.pt")
+        == figures["weights"]["sha256"]
+    )
+    assert written["provenance"]["commit"] == "0123abc"
+    rows = written["test"]["rows"]
+    assert {"V=1 student", "V=2 student", "V=3 student", "V=2 teacher", "V=2 constant"} <= set(rows)
+    lo, hi = rows["V=2 student"]["ci95_sequences"]
+    assert lo <= rows["V=2 student"]["abs_rel"] <= hi and len(rows["V=2 student"]["per_sequence"]) == 2
+    # the check is what hybrid.reconstruct gives with no --checkpoint: the packed weights, by their hash
+    assert written["check"]["model"] == {
+        "source": "default",
+        "sha256": written["weights"]["sha256"],
+        "weights_dtype": "float16",
+    }
+    assert written["check_float32"]["model"]["weights_dtype"] == "float32"
+    card = (weights_dir / "MODEL_CARD.md").read_text()
+    assert written["weights"]["sha256"] in card and "0123abc" in card
+    assert f"{rows['V=2 student']['abs_rel']:.4f}" in card
+    if written.get("real"):
+        assert set(written["real"]["after"]) == {"teacher", "self", "none"}
+        assert "unadapted student" in card

@@ -112,14 +112,13 @@ def test_find_teacher(world, tmp_path):
     assert find_teacher(s2) == student.with_name("teacher.pt")
 
 
-def test_no_teacher_means_no_cross_teaching_and_says_so(world, tmp_path):
+def test_teacher_anchor_without_a_teacher_means_no_cross_teaching_and_says_so(world, tmp_path):
     _, seq_dir, student = world
     lone = tmp_path / "lone.pt"
     lone.write_bytes(student.read_bytes())
     loaded = load_model(lone)
-    res = adapt_student(
-        loaded.model, loaded.cfg, read_sequence(seq_dir), tmp_path / "a", AdaptOptions(steps=1), "cpu", lone
-    )
+    opts = AdaptOptions(steps=1, anchor="teacher")
+    res = adapt_student(loaded.model, loaded.cfg, read_sequence(seq_dir), tmp_path / "a", opts, "cpu", lone)
     assert res.summary["cross_teaching"] == 0 and "cross-teaching is off" in res.summary["notes"][0]
 
 
@@ -184,6 +183,26 @@ def test_self_anchor_needs_no_teacher_and_is_the_unadapted_student(world, tmp_pa
     assert any("anchor: self" in note for note in res.summary["notes"])
     with pytest.raises(Exception, match="anchor must be one of"):
         adapt_student(loaded.model, loaded.cfg, seq, tmp_path / "b", AdaptOptions(steps=1, anchor="x"), "cpu")
+
+
+def test_the_default_anchor_is_the_teacher_when_found_else_the_unadapted_student(world, tmp_path):
+    """``auto`` (the default): a run's student finds its teacher; the shipped default weights, alone, anchor
+    to themselves instead of adapting without cross-teaching."""
+    _, seq_dir, student = world
+    lone = tmp_path / "lone.pt"
+    lone.write_bytes(student.read_bytes())
+    seq = read_sequence(seq_dir)
+    assert AdaptOptions().anchor == "auto"
+    for ckpt, want, phrase in (
+        (student, "teacher", "cross-teaching from the teacher"),
+        (lone, "self", "anchor: self"),
+    ):
+        loaded = load_model(ckpt)
+        opts = AdaptOptions(steps=1, sfm=False)
+        res = adapt_student(loaded.model, loaded.cfg, seq, tmp_path / want, opts, "cpu", ckpt)
+        assert res.summary["anchor"] == want and res.summary["cross_teaching"] > 0
+        assert any(phrase in note for note in res.summary["notes"]), res.summary["notes"]
+    assert any("no teacher given or found" in note for note in res.summary["notes"])
 
 
 def test_adaptation_uses_the_videos_own_colmap_reconstruction_and_says_so(world, tmp_path):
