@@ -161,7 +161,9 @@ def rendered_accuracy(
     return {"seeds": list(seeds), "frames_per_sequence": frames, "size": list(size), "rows": rows}
 
 
-def reconstruct_figure(spec: dict, checkpoint: Path | None, work: Path, default_weights: Path) -> dict:
+def reconstruct_figure(
+    spec: dict, checkpoint: Path | None, work: Path, default_weights: Path, figure: Path | None = None
+) -> dict:
     """``hybrid.reconstruct`` with default settings on the rendered sequence ``spec``, scored by
     ``hybrid.evaluate``: Abs Rel of the model and of constant depth, frames/s."""
     seq_dir = work / f"{spec['scene']}_{spec['seed']}_{spec['frames']}"
@@ -181,6 +183,8 @@ def reconstruct_figure(spec: dict, checkpoint: Path | None, work: Path, default_
         )
     )
     m = evaluate(EvaluateOptions(reconstruction=rec, gt=seq_dir, sweep=(), progress=False))
+    if figure is not None:
+        demo_figure(seq_dir, rec, figure)
     return {
         "sequence": spec,
         "views": info["views"],
@@ -192,6 +196,41 @@ def reconstruct_figure(spec: dict, checkpoint: Path | None, work: Path, default_
         "fps_network": info["fps"]["network"],
         "model": {k: info["model"].get(k) for k in ("source", "sha256", "weights_dtype")},
     }
+
+
+def demo_figure(seq_dir: Path, rec_dir: Path, out: Path, frames: tuple[int, ...] = (4, 12, 20)) -> Path:
+    """Rendered frames, their true depth and the default weights' depth (median-scaled, one colour scale
+    per frame) from ``make demo``'s reconstruction: what the shipped weights produce."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hybrid.data.readers import read_sequence
+    from hybrid.evaluation.inputs import read_reconstruction
+
+    seq, rec = read_sequence(seq_dir), read_reconstruction(rec_dir)
+    frames = tuple(i for i in frames if i < len(seq)) or (len(seq) - 1,)
+    fig, axes = plt.subplots(3, len(frames), figsize=(3.2 * len(frames), 7.2), squeeze=False)
+    for c, i in enumerate(frames):
+        gt, pred = seq.depth(i), rec.depth(i)
+        valid = gt > 0
+        pred = pred * np.median(gt[valid]) / np.median(pred[valid])
+        lo, hi = np.percentile(gt[valid], [2, 98])
+        axes[0, c].imshow(seq.image(i))
+        axes[0, c].set_title(f"frame {i}")
+        axes[1, c].imshow(np.where(valid, gt, np.nan), cmap="magma_r", vmin=lo, vmax=hi)
+        axes[2, c].imshow(pred, cmap="magma_r", vmin=lo, vmax=hi)
+    axes[1, 0].set_ylabel("true depth")
+    axes[2, 0].set_ylabel("default weights")
+    for a in axes.ravel():
+        a.set_xticks([])
+        a.set_yticks([])
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
 
 
 def network_speed(model, size: tuple[int, int], repeats: int = 3, frames: int = FRAMES) -> dict:
@@ -260,6 +299,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--preset", default="cpu", help="the preset the run must be (smoke for the smoke test)")
     p.add_argument("--quick", action="store_true", help="a smoke run: tiny sequences, one adaptation step")
+    p.add_argument(
+        "--figure",
+        type=Path,
+        default=ROOT / "docs" / "images" / "default_weights_demo.png",
+        help="the picture of make demo's frames, true depth and the default weights' depth",
+    )
     args = p.parse_args(argv)
     frames, n_seq = (4, 2) if args.quick else (FRAMES, None)
     check, demo_spec = (
@@ -330,7 +375,7 @@ def main(argv: list[str] | None = None) -> dict:
         work = Path(tmp)
         figures["check"] = reconstruct_figure(check, None, work, weights)
         figures["check_float32"] = reconstruct_figure(check, student_ckpt, work, weights)
-        figures["demo"] = reconstruct_figure(demo_spec, None, work, weights)
+        figures["demo"] = reconstruct_figure(demo_spec, None, work, weights, args.figure)
     figures["speed"] = network_speed(shipped.model, size, 1 if args.quick else 3, frames)
     if args.real:
         print("the real sinus sequence before and after --adapt (minutes) ...")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import logging
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -398,7 +399,77 @@ def make_config(
     return cfg
 
 
+# Bounds of the plain numeric keys, checked for every config however it was made (preset, file, --set,
+# --adapt-set, a checkpoint's): (key, lowest, highest, lowest allowed itself?). None = unbounded.
+_BOUNDS: tuple[tuple[str, float | None, float | None, bool], ...] = (
+    ("seed", None, None, True),
+    ("log_every", 1, None, True),
+    ("checkpoint_every", 1, None, True),
+    ("keep_last", 0, None, True),
+    ("model.num_bins", 2, None, True),
+    ("model.range_momentum", 0, 1, True),
+    ("model.num_keypoints", 1, None, True),
+    ("model.patch_stride", 1, None, True),
+    ("model.correlation_window", 3, None, True),
+    ("model.cost_volume_chunk", 0, None, True),
+    ("model.translation_scale", 0, None, False),
+    ("optim.lr", 0, None, False),
+    ("optim.weight_decay", 0, None, True),
+    ("optim.epochs", 1, None, True),
+    ("optim.max_steps", 0, None, True),
+    ("optim.lr_step_epochs", 1, None, True),
+    ("optim.lr_gamma", 0, 1, False),
+    ("optim.grad_clip", 0, None, True),
+    ("optim.freeze_pose_range_step", 0, None, True),
+    ("teacher.lr", 0, None, False),
+    ("teacher.batch_size", 1, None, True),
+    ("teacher.flow_epochs", 0, None, True),
+    ("teacher.depth_epochs", 1, None, True),
+    ("teacher.flow_max_steps", 0, None, True),
+    ("teacher.depth_max_steps", 0, None, True),
+    ("data.num_lookup", 1, None, True),
+    ("data.static_prob", 0, 1, True),
+    ("data.zero_cv_prob", 0, 1, True),
+    ("data.synth_frames", 3, None, True),
+    ("data.synth_sequences", 1, None, True),
+)
+
+
+def _check_bounds(cfg: TrainConfig, source: str) -> None:
+    """Every number finite, and each key of :data:`_BOUNDS` inside its range (one message naming the key)."""
+    for section, d in config_to_dict(cfg).items():
+        for key, value in d.items() if isinstance(d, dict) else [(None, d)]:
+            name = f"{section}.{key}" if key else section
+            for v in value if isinstance(value, list) else [value]:
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise ConfigError(f"{source}: {name} must be a finite number, got {v}")
+    for name, lo, hi, lo_ok in _BOUNDS:
+        node: Any = cfg
+        for part in name.split("."):
+            node = getattr(node, part)
+        too_low = lo is not None and (node < lo or (node == lo and not lo_ok))
+        if too_low or (hi is not None and node > hi):
+            if hi is None:
+                want = f"at least {lo}" if lo_ok else f"above {lo}"
+            else:
+                want = f"in [{lo}, {hi}]" if lo_ok else f"in ({lo}, {hi}]"
+            raise ConfigError(f"{source}: {name} must be {want}, got {node}")
+    b1, b2 = cfg.optim.betas
+    if not (0 <= b1 < 1 and 0 <= b2 < 1):
+        raise ConfigError(f"{source}: optim.betas must each be in [0, 1), got {cfg.optim.betas}")
+    if cfg.model.correlation_window % 2 == 0:
+        raise ConfigError(
+            f"{source}: model.correlation_window must be odd (it has a centre), got {cfg.model.correlation_window}"
+        )
+    if cfg.data.static_prob + cfg.data.zero_cv_prob > 1:
+        raise ConfigError(
+            f"{source}: data.static_prob + data.zero_cv_prob are shares of the samples, at most 1 together, "
+            f"got {cfg.data.static_prob} + {cfg.data.zero_cv_prob}"
+        )
+
+
 def _validate(cfg: TrainConfig, source: str) -> None:
+    _check_bounds(cfg, source)
     if cfg.model.bin_spacing not in ("linear", "inverse"):
         raise ConfigError(f"{source}: model.bin_spacing must be 'linear' or 'inverse'")
     if cfg.model.range_source not in RANGE_SOURCES:

@@ -490,6 +490,7 @@ def test_default_weights_packs_scores_and_writes_the_card(tmp_path):
     )
     weights_dir = tmp_path / "weights"
     args = ["--run", str(run_dir), "--weights-dir", str(weights_dir), "--preset", "smoke", "--quick"]
+    args += ["--figure", str(tmp_path / "demo.png")]
     with pytest.raises(SystemExit, match="--trained-at"):  # a run made by hand must name its commit
         default_weights.main(args + ["--threads", "1"])
     figures = default_weights.main(args + ["--trained-at", "0123abc", "--threads", "1", "--adapt-seeds", "0"])
@@ -511,6 +512,7 @@ def test_default_weights_packs_scores_and_writes_the_card(tmp_path):
         "weights_dtype": "float16",
     }
     assert written["check_float32"]["model"]["weights_dtype"] == "float32"
+    assert plt.imread(tmp_path / "demo.png").shape[0] > 100  # the picture of what the weights produce
     card = (weights_dir / "MODEL_CARD.md").read_text()
     assert written["weights"]["sha256"] in card and "0123abc" in card
     assert f"{rows['V=2 student']['abs_rel']:.4f}" in card
