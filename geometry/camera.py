@@ -8,6 +8,7 @@ what ``align_corners=True`` sampling assumes.
 
 from __future__ import annotations
 
+import math
 import os
 
 import cv2
@@ -246,7 +247,8 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
 def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory; returns timestamps ``N`` and world_from_camera ``N,4,4`` (float64).
 
-    Raises ValueError naming the file and line when a line does not have 8 numbers.
+    Raises ValueError naming the file and line when a line does not have 8 finite numbers or its quaternion
+    is not of unit norm (within 1%; a rounded one is normalised by quaternion_to_matrix).
     """
     stamps, rows = [], []
     with open(path) as f:
@@ -263,8 +265,15 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                 raise ValueError(
                     f"{path}:{lineno}: expected 8 values 't tx ty tz qx qy qz qw', got {len(vals)}"
                 )
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError(f"{path}:{lineno}: not finite: {line!r}")
+            norm = math.sqrt(sum(v * v for v in vals[4:]))
+            if abs(norm - 1) > 0.01:
+                raise ValueError(
+                    f"{path}:{lineno}: the quaternion qx qy qz qw has norm {norm:.4g}, not 1: not a rotation"
+                )
             stamps.append(vals[0])
-            rows.append(vals[1:])
+            rows.append(vals[1:])  # quaternion_to_matrix normalises
     if not rows:
         return np.zeros(0), np.zeros((0, 4, 4))
     arr = np.array(rows)

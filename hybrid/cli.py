@@ -42,8 +42,8 @@ def run_command(
         where = f": {e.filename}" if e.filename else ""
         print(f"error: {e.strerror or e}{where}", file=sys.stderr)
         return EXIT_USER_ERROR
-    except KeyboardInterrupt:
-        print(f"interrupted: {interrupted}", file=sys.stderr)
+    except KeyboardInterrupt as e:  # the library may say what it left (e.g. a run without a checkpoint)
+        print(f"interrupted: {e.args[0] if e.args else interrupted}", file=sys.stderr)
         return EXIT_INTERRUPTED
 
 

@@ -22,13 +22,22 @@ from pathlib import Path
 from hybrid.cli import run_command, setup_logging, size_argument
 from hybrid.data.readers import read_sequence
 from hybrid.data.synthetic import generate_sequence
+from hybrid.errors import OutputError
 from hybrid.evaluation.pipeline import EvaluateOptions, evaluate
 from hybrid.evaluation.tables import format_metrics
-from hybrid.outputs import read_marker
+from hybrid.outputs import (
+    MARKER,
+    check_apart_from_inputs,
+    check_replaceable,
+    check_writable,
+    read_marker,
+    write_marker,
+)
 from hybrid.reconstruction.pipeline import ReconstructOptions, reconstruct
 from hybrid.report import sequence_report
 from hybrid.training.run import TrainOptions, run_training
 
+WRITTEN_BY = "hybrid.demo"
 DEMO_TRAINING = [
     "data.width=128",
     "data.height=96",
@@ -87,7 +96,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run_demo(args: argparse.Namespace) -> int:
     out = args.out
+    # the demo's own folder: a rerun replaces what it wrote there (and says so); any other folder is refused
+    check_apart_from_inputs(out, [args.checkpoint] if args.checkpoint else [])
+    if out.is_dir() and any(out.iterdir()):
+        marker = read_marker(out)
+        if marker is None:
+            raise OutputError(
+                f"{out}: exists and was not written by this tool's demo (no {MARKER}); the demo writes into "
+                "a folder of its own: choose another --out"
+            )
+        check_replaceable(out, marker, WRITTEN_BY, "(a rerun)")
+    check_writable(out)
     out.mkdir(parents=True, exist_ok=True)
+    if read_marker(out) is None:
+        write_marker(out, WRITTEN_BY)
     seq_dir = out / "sequence"
     generate_sequence(
         seq_dir,

@@ -200,12 +200,12 @@ def main(argv: list[str] | None = None) -> int:
         metrics = evaluate(opts)
         print(format_metrics(metrics))
         print(f"wrote {args.reconstruction / 'metrics.json'} and {args.reconstruction / 'report.html'}")
-        if args.colmap and not metrics["colmap"]["ok"]:
+        if args.colmap and not metrics["colmap"]["ok"]:  # a measured outcome, in metrics.json, not a failure
             print(
-                f"error: COLMAP check failed: {metrics['colmap']['error']} (the network's metrics were written)",
+                f"WARNING: COLMAP could not be compared: {metrics['colmap']['error']} (colmap.registered = "
+                f"{metrics['colmap'].get('registered', 0)} in metrics.json; the network's metrics were written)",
                 file=sys.stderr,
             )
-            return 2
         return 0
 
     return run_command(body)

@@ -4,9 +4,12 @@ Every folder a command writes (a reconstruction, a rendered sequence, a training
 rules (:func:`check_output`):
 
 - it may not be, contain, or lie inside one of the command's inputs;
-- an existing non-empty folder is replaced only with ``overwrite``, and only when this tool wrote it: each
-  output folder carries a marker file (:data:`MARKER`) saying which command wrote it and when; a folder
-  without one is never deleted;
+- an existing non-empty folder is replaced only with ``overwrite``, only when this tool wrote it, and only
+  by the command that wrote it (a reconstruction never replaces a training run or a rendered sequence):
+  each output folder carries a marker file (:data:`MARKER`) saying which command wrote it, what kind of
+  output it is, and when; a folder without one is never deleted;
+- nor is one that holds files the tool does not write there (each kind's layout, :data:`LAYOUTS`): they are
+  named, and the user moves them first;
 - its parent must be writable, which is checked before any work starts.
 
 Folders that are written in one go are built in a hidden temporary folder beside the target and moved into
@@ -16,6 +19,7 @@ the permissions of the user's umask (``tempfile.mkdtemp`` alone would leave them
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import logging
 import os
@@ -29,7 +33,11 @@ from hybrid.errors import OutputError
 
 __all__ = [
     "MARKER",
+    "KINDS",
+    "LAYOUTS",
+    "foreign_files",
     "check_output",
+    "check_replaceable",
     "check_apart_from_inputs",
     "check_writable",
     "read_marker",
@@ -41,6 +49,79 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 MARKER = ".endo-lpm-output.json"
+
+
+# What each command's output folder is, in words, and the files it writes there (fnmatch patterns of paths
+# relative to the folder; ``*`` crosses folders). A reconstruction also receives what hybrid.evaluate adds.
+KINDS = {
+    "hybrid.reconstruct": "a reconstruction",
+    "hybrid.train": "a training run",
+    "hybrid.synth": "a rendered sequence",
+    "hybrid.data.writer": "a sequence folder",
+    "hybrid.evaluate --dataset": "a dataset evaluation",
+    "hybrid.demo": "the demo's output",
+}
+_SEQUENCE = ("images/*", "depth/*", "poses.txt", "intrinsics.txt", "mask.png")
+LAYOUTS: dict[str, tuple[str, ...]] = {
+    "hybrid.reconstruct": (
+        "reconstruction.json",
+        "report.html",
+        "preview.png",
+        "cloud.png",
+        "trajectory.png",
+        "poses*.txt",
+        "cloud.ply",
+        "depth/*",
+        "depth_vis/*",
+        "sparse/*",
+        "adapt/*",
+        "metrics.json",
+        "evaluation.png",
+        "colmap/*",
+    ),
+    "hybrid.train": (
+        "config.toml",
+        "log.jsonl",
+        "summary.json",
+        "teacher_path.txt",
+        "provenance.json",
+        "tb/*",
+        "checkpoints/*",
+    ),
+    "hybrid.synth": _SEQUENCE,
+    "hybrid.data.writer": _SEQUENCE,
+    "hybrid.evaluate --dataset": (
+        "metrics.json",
+        "tables.txt",
+        "tables.tex",
+        "samples.png",
+        "predictions_V*.npz",
+        "report.html",
+    ),
+    "hybrid.demo": ("sequence_report.html", "sequence/*", "reconstruction/*", "train/*"),
+}
+
+
+def kind_of(written_by: str) -> str:
+    """The kind of output a command writes, in words ("a reconstruction")."""
+    return KINDS.get(written_by, f"an output of {written_by}")
+
+
+def foreign_files(folder: str | os.PathLike, written_by: str) -> list[str]:
+    """Files under ``folder`` that ``written_by`` does not write there (its :data:`LAYOUTS`), as relative
+    paths; every file counts for a command without a layout."""
+    folder = Path(folder)
+    patterns = LAYOUTS.get(written_by, ())
+    out = []
+    for p in sorted(folder.rglob("*")):
+        if p.is_dir() and not p.is_symlink():
+            continue
+        rel = p.relative_to(folder).as_posix()
+        if rel == MARKER or rel.startswith(".") or "/." in rel:  # the marker, and our own temporary files
+            continue
+        if not any(fnmatch.fnmatchcase(rel, pat) for pat in patterns):
+            out.append(rel)
+    return out
 
 
 def read_marker(folder: str | os.PathLike) -> dict | None:
@@ -55,7 +136,8 @@ def read_marker(folder: str | os.PathLike) -> dict | None:
 def write_marker(folder: str | os.PathLike, written_by: str) -> None:
     """Mark ``folder`` as written by the command ``written_by`` (e.g. ``hybrid.reconstruct``)."""
     created = time.strftime("%Y-%m-%d %H:%M:%S")
-    (Path(folder) / MARKER).write_text(json.dumps({"written_by": written_by, "created": created}) + "\n")
+    marker = {"written_by": written_by, "kind": kind_of(written_by), "created": created}
+    (Path(folder) / MARKER).write_text(json.dumps(marker) + "\n")
 
 
 def _inside(a: Path, b: Path) -> bool:
@@ -122,7 +204,27 @@ def check_output(
                 f"{out}: folder exists and was not written by this tool (no {MARKER}), so {flag} does not "
                 "replace it; choose another folder or delete it yourself"
             )
+        check_replaceable(out, marker, written_by, flag)
     check_writable(out)
+
+
+def check_replaceable(out: Path, marker: dict, written_by: str, flag: str = "--overwrite") -> None:
+    """Raise :class:`OutputError` unless ``written_by`` may replace the marked folder ``out``: it must have
+    written it itself, and the folder may hold nothing else than what it writes there."""
+    theirs = str(marker.get("written_by"))
+    if theirs != written_by:
+        raise OutputError(
+            f"{out}: holds {kind_of(theirs)} (written by {theirs} on {marker.get('created')}); {written_by} "
+            f"{flag} replaces only {kind_of(written_by)}. Choose another folder, or replace it with "
+            f"{theirs} {flag}"
+        )
+    foreign = foreign_files(out, written_by)
+    if foreign:
+        shown = ", ".join(foreign[:8]) + (f" and {len(foreign) - 8} more" if len(foreign) > 8 else "")
+        raise OutputError(
+            f"{out}: holds files this tool did not write ({shown}); {flag} would delete them, so it replaces "
+            "nothing: move them elsewhere first, or choose another folder"
+        )
 
 
 def temporary_output(path: str | os.PathLike) -> Path:

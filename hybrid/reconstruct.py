@@ -14,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hybrid.cli import lookup_argument, run_command, setup_logging, size_argument
+from hybrid.cli import EXIT_USER_ERROR, lookup_argument, run_command, setup_logging, size_argument
 from hybrid.reconstruction.odometry import POSE_SOURCES
 from hybrid.reconstruction.pipeline import (
     DEFAULT_ADAPT_STEPS,
@@ -124,7 +124,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--adapt-anchor",
         choices=ANCHORS,
-        default="auto",
         help="whom the adaptation's cross-teaching pulls toward: the run's teacher (the paper), self (the "
         "student as it was before adapting; no teacher checkpoint needed), or auto (default): the teacher "
         "when --adapt-teacher names one or one lies beside the checkpoint, else self (the default weights "
@@ -141,7 +140,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--adapt-sfm",
         action=argparse.BooleanOptionalAction,
-        default=True,
         help="reconstruct the sequence with COLMAP first and adapt toward its poses and sparse depths, taken "
         "from the video itself (default: on; without a reconstruction the adaptation goes on without them "
         "and says so)",
@@ -150,7 +148,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--adapt-sfm-weights",
         type=float,
         nargs=2,
-        default=(1.0, 1.0),
         metavar=("POSE", "DEPTH"),
         help="loss weights of the COLMAP pose prior and of its sparse depths (default: 1 1)",
     )
@@ -164,7 +161,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--adapt-seed",
         type=int,
-        default=0,
         help="the adaptation's sample order and augmentations (default 0)",
     )
     p.add_argument("--device", choices=["cpu", "cuda", "mps"], help="default: cuda, then mps, then cpu")
@@ -177,9 +173,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+ADAPT_FLAGS = {
+    "adapt_teacher": "--adapt-teacher",
+    "adapt_anchor": "--adapt-anchor",
+    "adapt_overrides": "--adapt-set",
+    "adapt_sfm": "--adapt-sfm / --no-adapt-sfm",
+    "adapt_sfm_weights": "--adapt-sfm-weights",
+    "adapt_seed": "--adapt-seed",
+}
+
+
+def option_errors(args: argparse.Namespace) -> list[str]:
+    """Options that contradict each other or mean nothing here, as messages (empty: none)."""
+    errors = []
+    given = [flag for name, flag in ADAPT_FLAGS.items() if getattr(args, name) is not None]
+    if given and args.adapt is None:
+        errors.append(
+            f"{', '.join(given)} set(s) the adaptation, but --adapt is not given: add --adapt or drop them"
+        )
+    if args.adapt_sfm_weights is not None and min(args.adapt_sfm_weights) < 0:
+        errors.append(
+            f"--adapt-sfm-weights are loss weights, >= 0, got {' '.join(map(str, args.adapt_sfm_weights))}"
+        )
+    return errors
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.quiet)
+    errors = option_errors(args)
+    if errors:
+        print(f"error: {errors[0]}", file=sys.stderr)
+        return EXIT_USER_ERROR
     opts = ReconstructOptions(
         sequence=args.sequence,
         out=args.out,
@@ -193,10 +218,10 @@ def main(argv: list[str] | None = None) -> int:
         adapt=args.adapt,
         adapt_teacher=args.adapt_teacher,
         adapt_overrides=args.adapt_overrides,
-        adapt_anchor=args.adapt_anchor,
-        adapt_sfm=args.adapt_sfm,
-        adapt_sfm_weights=tuple(args.adapt_sfm_weights),
-        adapt_seed=args.adapt_seed,
+        adapt_anchor=args.adapt_anchor or "auto",
+        adapt_sfm=True if args.adapt_sfm is None else args.adapt_sfm,
+        adapt_sfm_weights=tuple(args.adapt_sfm_weights or (1.0, 1.0)),
+        adapt_seed=args.adapt_seed or 0,
         poses=args.poses,
         device=args.device,
         overwrite=args.overwrite,

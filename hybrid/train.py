@@ -117,9 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         run_training(opts)
         return 0
 
-    return run_command(
-        body, f"the last checkpoint is kept in {args.out / 'checkpoints'}; continue with --resume"
-    )
+    return run_command(body, f"{args.out}: nothing was changed")
 
 
 if __name__ == "__main__":

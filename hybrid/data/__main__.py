@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("root", type=Path)
     e.add_argument("--split", type=Path, required=True, help="split file (e.g. test_files.txt)")
     e.add_argument("--out", type=Path, required=True, help="output .npz (e.g. gt_depths.npz)")
+    e.add_argument(
+        "--overwrite", action="store_true", help="replace an existing --out (only one this command wrote)"
+    )
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -92,7 +95,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.out.suffix != ".npz":
             raise SequenceError(f"{args.out}: the depth export is an .npz file")
         entries = read_split(args.split)
-        path = export_depth(dataset, args.root, entries, args.out, progress=not args.quiet)
+        path = export_depth(
+            dataset,
+            args.root,
+            entries,
+            args.out,
+            progress=not args.quiet,
+            overwrite=args.overwrite,
+            inputs=(args.split,),
+        )
         print(f"wrote {path} ({len(entries)} depth maps)")
         return 0
 

@@ -183,8 +183,32 @@ class VideoFrames:
         return f"VideoFrames({str(self.path)!r}, frames={len(self)}, size={self.size})"
 
 
+_PNG_END = b"IEND\xaeB`\x82"  # the IEND chunk's type and CRC close every complete PNG
+_JPEG_END = b"\xff\xd9"  # the end-of-image marker
+
+
+def check_complete_image(path: Path) -> None:
+    """SequenceError for a PNG or JPEG whose end is missing (a truncated copy or download), before any
+    decoder sees it: they would decode half a frame as grey (JPEG) or print libpng noise and fail."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(0, size - 1024))
+            tail = f.read().rstrip(b"\x00")  # some writers pad the end
+    except OSError:
+        return  # the caller reports the unreadable file
+    if head.startswith(b"\x89PNG") and not tail.endswith(_PNG_END):
+        raise SequenceError(f"{path}: a truncated PNG (its IEND end chunk is missing): copy the file again")
+    if head.startswith(b"\xff\xd8") and _JPEG_END not in tail[-64:]:
+        raise SequenceError(
+            f"{path}: a truncated JPEG (its end-of-image marker is missing): copy the file again"
+        )
+
+
 def image_file_size(path: Path) -> tuple[int, int]:
-    """(H, W) from the file header (no decoding)."""
+    """(H, W) from the file header (no decoding); a truncated PNG or JPEG is refused."""
+    check_complete_image(path)
     try:
         with Image.open(path) as im:
             w, h = im.size
@@ -208,6 +232,7 @@ def common_image_size(files: list[Path]) -> tuple[int, int]:
 
 
 def read_image_file(path: Path) -> np.ndarray:
+    check_complete_image(path)
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise SequenceError(f"{path}: not a readable image")

@@ -69,6 +69,18 @@ def read_intrinsics(path: str | os.PathLike) -> np.ndarray:
     return K
 
 
+def check_intrinsics_fit(K: np.ndarray, size_hw: tuple[int, int], path: Path) -> None:
+    """SequenceError unless the principal point of ``K`` lies inside frames of ``size_hw`` (H, W): a K of
+    another resolution, or a transposed one, would otherwise run and give wrong geometry."""
+    H, W = size_hw
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    if not (0 <= cx <= W and 0 <= cy <= H):
+        raise SequenceError(
+            f"{path}: the principal point ({cx:g}, {cy:g}) lies outside the {W}x{H} frames; K must be in "
+            "pixels of these frames (scaled with them if they were resized)"
+        )
+
+
 def read_sequence(path: str | os.PathLike) -> Sequence:
     """Read a plain sequence folder, a video file (mp4/avi/...), or a sinus SfM folder (detected).
 
@@ -103,6 +115,8 @@ def _read_video(path: Path) -> Sequence:
     if K is None:
         notes.append(_missing_k_note(k_path))
         logger.info("%s: %s", path, notes[-1])
+    else:
+        check_intrinsics_fit(K, frames.size, k_path)
     mask_path = path.with_name(MASK_NAME)
     mask = checked_mask(mask_path, frames.size) if mask_path.is_file() else None
     seq = Sequence(images=frames, K=K, mask=mask, name=path.stem, source=path, notes=tuple(notes))
@@ -123,6 +137,8 @@ def _read_folder(root: Path) -> Sequence:
     if K is None:
         notes.append(_missing_k_note(k_path))
         logger.info("%s: %s", root, notes[-1])
+    else:
+        check_intrinsics_fit(K, size, k_path)
 
     depths = None
     depth_dir = root / "depth"

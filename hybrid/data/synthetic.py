@@ -32,13 +32,14 @@ def generate_sequence(
     K, mask, look, it = iter_frames(
         scene, frames, size, seed, texture, hfov_deg, fov_mask, appearance, **appearance_overrides
     )
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, total=frames, desc=f"render {scene}", unit="frame")
     depth_lo, depth_hi, means = np.inf, 0.0, []
     start = time.perf_counter()
+    # the writer checks the output folder first, before a progress bar or a rendered frame
     with SequenceWriter(out_dir, K, mask=mask, overwrite=overwrite, written_by="hybrid.synth") as writer:
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=frames, desc=f"render {scene}", unit="frame")
         for f in it:
             writer.add(f.image, depth_mm=f.depth, world_from_camera=f.world_from_camera)
             valid = f.depth > 0

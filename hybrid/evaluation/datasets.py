@@ -37,8 +37,14 @@ from hybrid.evaluation.depth import DEPTH_METRIC_KEYS, frame_depth_metrics, summ
 from hybrid.evaluation.pose import pose_metrics
 from hybrid.evaluation.tables import format_table
 from hybrid.io import write_json
-from hybrid.models import LoadedModel, load_model, pick_device
-from hybrid.outputs import check_output, finish_output, temporary_output
+from hybrid.models import LoadedModel, default_weights_path, load_model, pick_device
+from hybrid.outputs import (
+    check_apart_from_inputs,
+    check_output,
+    check_writable,
+    finish_output,
+    temporary_output,
+)
 from hybrid.reconstruction.frames import plan_frames
 from hybrid.reconstruction.streaming import run_inference
 from hybrid.report import colorize_depth, image_grid
@@ -86,12 +92,40 @@ class DatasetEvalOptions:
     method: str | None = None  # the row's name in the tables (default: the checkpoint's)
 
 
+EXPORT_SIGNATURE = "hybrid.data export-depth"
+
+
 def export_depth(
-    dataset: Dataset, root: Path, entries: list[SplitEntry], out: Path, progress: bool = True
+    dataset: Dataset,
+    root: Path,
+    entries: list[SplitEntry],
+    out: Path,
+    progress: bool = True,
+    overwrite: bool = False,
+    inputs: tuple = (),
 ) -> Path:
     """The ground-truth depth of each split entry (full resolution, mm, 0 = none), stacked in split order
-    into ``out`` (``.npz`` with ``data`` ``N,H,W`` float32, the anchors' ``gt_depths.npz``, and ``frames``,
-    the split lines)."""
+    into ``out`` (``.npz`` with ``data`` ``N,H,W`` float32, the anchors' ``gt_depths.npz``, ``frames``, the
+    split lines, and ``written_by``). An existing ``out`` is replaced only with ``overwrite`` and only when
+    this command wrote it; ``out`` may not be one of ``inputs`` (the split file) nor lie inside ``root``."""
+    out = Path(out)
+    check_apart_from_inputs(out, [root, *inputs])
+    if out.exists():
+        if not overwrite:
+            raise SequenceError(f"{out}: exists; pass --overwrite to replace it, or choose another --out")
+        try:
+            with np.load(out, allow_pickle=False) as f:
+                ours = "written_by" in f.files and str(f["written_by"]) == EXPORT_SIGNATURE
+                old_frames = len(f["frames"]) if "frames" in f.files else None
+        except (OSError, ValueError):
+            ours, old_frames = False, None
+        if not ours:
+            raise SequenceError(
+                f"{out}: exists and was not written by hybrid.data export-depth, so --overwrite does not "
+                "replace it; choose another --out or delete it yourself"
+            )
+        logger.warning("replacing %s (a depth export of %s frames)", out, old_frames)
+    check_writable(out.parent)
     depths, lines = [], []
     targets = dataset.evaluation_targets(Path(root), entries)
     for entry, seq, p in tqdm(targets, total=len(entries), desc="export depth", disable=not progress):
@@ -104,11 +138,18 @@ def export_depth(
         raise SequenceError(
             f"{root}: the split's frames have several sizes ({sorted(shapes)}); export per size"
         )
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.partial.npz")
-    np.savez_compressed(tmp, data=np.stack(depths).astype(np.float32), frames=np.array(lines))
-    os.replace(tmp, out)
+    try:
+        np.savez_compressed(
+            tmp,
+            data=np.stack(depths).astype(np.float32),
+            frames=np.array(lines),
+            written_by=np.array(EXPORT_SIGNATURE),
+        )
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return out
 
 
@@ -351,7 +392,10 @@ def evaluate_dataset(opts: DatasetEvalOptions, predictor: Predictor | None = Non
     dataset.check_root(root)
     if any(v < 1 for v in opts.views):
         raise EvaluationError(f"--views values must be >= 1 (1 = single frame), got {list(opts.views)}")
-    check_output(opts.out, WRITTEN_BY, inputs=[root], overwrite=opts.overwrite)
+    # every file it reads is an input: the output may be, contain or lie inside none of them
+    inputs = [root, *(Path(x) for x in (opts.split, opts.gt_depths) if x), *map(Path, opts.pose_splits)]
+    inputs.append(Path(opts.checkpoint) if opts.checkpoint else default_weights_path())
+    check_output(opts.out, WRITTEN_BY, inputs=inputs, overwrite=opts.overwrite)
     entries = read_split(opts.split) if opts.split else dataset.default_split(root, "test")
     if not entries:
         raise EvaluationError(f"{root}: no frames with ground-truth depth to evaluate on")

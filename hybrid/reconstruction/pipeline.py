@@ -26,6 +26,7 @@ that looks complete.
 
 from __future__ import annotations
 
+import copy
 import logging
 import shutil
 import time
@@ -41,12 +42,13 @@ from geometry.camera import write_tum
 from geometry.pointcloud import cloud_settings, fuse_depth_maps, write_ply
 from geometry.sfm import write_colmap_model
 from hybrid.checkpoint import file_sha256
+from hybrid.config import apply_overrides
 from hybrid.data.files import frame_signature
 from hybrid.data.readers import read_sequence
 from hybrid.data.sequence import Sequence
 from hybrid.errors import ReconstructionError
 from hybrid.io import write_json
-from hybrid.models import UNTRAINED_WARNING, LoadedModel, load_model, pick_device
+from hybrid.models import UNTRAINED_WARNING, LoadedModel, default_weights_path, load_model, pick_device
 from hybrid.outputs import check_output, finish_output, temporary_output
 from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
 from hybrid.reconstruction.intrinsics import estimate_intrinsics
@@ -54,7 +56,7 @@ from hybrid.reconstruction.odometry import POSE_SOURCES, depth_odometry
 from hybrid.reconstruction.report import INFO_NAME, preview_image, render_report
 from hybrid.reconstruction.streaming import SKIP_DELTAS, refine_trajectory, run_inference
 from hybrid.report import cloud_figure, colorize_depth, image_grid, trajectory_figure
-from hybrid.training.adapt import ADAPT_OVERRIDES, AdaptOptions, adapt_student, check_adaptable
+from hybrid.training.adapt import ADAPT_OVERRIDES, AdaptOptions, adapt_student, check_adaptable, find_teacher
 from learning.inference import parse_lookup
 
 __all__ = ["REFINE_DEFAULT", "ReconstructOptions", "default_out_dir", "reconstruct"]
@@ -121,6 +123,22 @@ class ReconstructOptions:
     poses: str | None = None
 
 
+def reconstruct_inputs(opts: ReconstructOptions) -> list[Path]:
+    """Every file the reconstruction reads: the sequence, the weights (given, or the default ones), the
+    adaptation's teacher (given, or the run's own); the output may be, contain or lie inside none of them."""
+    inputs = [Path(opts.sequence)]
+    weights = (
+        Path(opts.checkpoint) if opts.checkpoint else Path(opts.default_weights or default_weights_path())
+    )
+    if opts.checkpoint or weights.is_file():
+        inputs.append(weights)
+    if opts.adapt is not None:
+        teacher = opts.adapt_teacher or (find_teacher(weights) if opts.checkpoint else None)
+        if teacher is not None:
+            inputs.append(Path(teacher))
+    return inputs
+
+
 def reconstruct(opts: ReconstructOptions) -> dict:
     """Run the whole reconstruction (see the module docstring); returns the ``reconstruction.json`` dict.
 
@@ -131,7 +149,7 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     path = Path(opts.sequence)
     seq = read_sequence(path)
     out = Path(opts.out) if opts.out else default_out_dir(path)
-    check_output(out, WRITTEN_BY, [path], opts.overwrite)
+    check_output(out, WRITTEN_BY, reconstruct_inputs(opts), opts.overwrite)
     if opts.max_frames is not None:
         if opts.max_frames < 1:
             raise ReconstructionError(f"--frames must be >= 1, got {opts.max_frames}")
@@ -142,6 +160,14 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         raise ReconstructionError(f"--lookup: {e}") from None
     if seq.K is None and not opts.estimate_intrinsics:
         raise ReconstructionError(_missing_intrinsics_message(seq, path))
+    if seq.K is not None and opts.estimate_intrinsics:
+        raise ReconstructionError(
+            f"{path}: comes with its intrinsics (fx {seq.K[0, 0]:g}, fy {seq.K[1, 1]:g}), which "
+            "--estimate-intrinsics would ignore: drop the flag to use them, or move intrinsics.txt away to "
+            "estimate K instead"
+        )
+    if opts.adapt is not None and min(opts.adapt_sfm_weights) < 0:
+        raise ReconstructionError(f"--adapt-sfm-weights are loss weights, >= 0, got {opts.adapt_sfm_weights}")
     if opts.adapt is not None:
         check_adaptable(opts.adapt, len(seq), path)  # before any work
     if opts.poses is None:
@@ -171,6 +197,17 @@ def reconstruct(opts: ReconstructOptions) -> dict:
     if len(seq) < V + 1:
         raise ReconstructionError(
             f"{path}: {len(seq)} frame(s), but --views {V + 1} needs at least {V + 1}; pass a smaller --views"
+        )
+    if isinstance(lookup, int) and V > 0 and lookup * V > len(seq) - 1:
+        raise ReconstructionError(
+            f"{path}: --lookup {lookup} with --views {V + 1} takes frames up to {lookup * V} before the target, "
+            f"but the sequence has {len(seq)} frames: no frame would get its lookup frames; pass a smaller "
+            "--lookup (or --lookup parallax)"
+        )
+    if opts.adapt is not None:  # the adaptation's config, checked before any work
+        apply_overrides(
+            copy.deepcopy(loaded.cfg),
+            list(ADAPT_OVERRIDES if opts.adapt_overrides is None else opts.adapt_overrides),
         )
     width, height = opts.size or (loaded.cfg.data.width, loaded.cfg.data.height)
 

@@ -92,6 +92,7 @@ class Loop:
         self.run_dir, self.cfg, self.d, self.device, self.dataset = run_dir, cfg, d, device, dataset
         self.ckpt_dir = run_dir / "checkpoints"
         self.save_state, self.progress = save_state, progress
+        self.after_save: Callable[[], None] | None = None  # called after each checkpoint is written
         self.tb = None
         if d.main and tensorboard:
             try:
@@ -191,15 +192,18 @@ class Loop:
             if cfg.keep_last > 0:
                 save_checkpoint(self.ckpt_dir / f"{name}-step{step:07d}.pt", weights)
             prune_checkpoints(self.ckpt_dir, name, cfg.keep_last)
-            if not self.save_state:
-                return
-            state = {
-                **weights,
-                "optimizer": optim.state_dict(),
-                "scheduler": sched.state_dict(),
-                "rng": {"torch": torch.get_rng_state()},
-            }
-            save_checkpoint(self.ckpt_dir / f"{name}_state.pt", state)
+            if self.save_state:
+                save_checkpoint(
+                    self.ckpt_dir / f"{name}_state.pt",
+                    {
+                        **weights,
+                        "optimizer": optim.state_dict(),
+                        "scheduler": sched.state_dict(),
+                        "rng": {"torch": torch.get_rng_state()},
+                    },
+                )
+            if self.after_save is not None:
+                self.after_save()
 
         from tqdm import tqdm
 

@@ -35,7 +35,7 @@ from hybrid.config import (
 from hybrid.data.datasets import get_dataset, read_split
 from hybrid.data.samples import TripletDataset
 from hybrid.data.sources import load_sequences
-from hybrid.errors import TrainingError
+from hybrid.errors import HybridError, TrainingError
 from hybrid.io import write_json
 from hybrid.models import load_teacher, pick_device
 from hybrid.outputs import MARKER, check_apart_from_inputs, check_output, check_writable, write_marker
@@ -134,6 +134,9 @@ def prepare_run_dir(opts: TrainOptions) -> dict[str, int]:
     never starts afresh) and prepare it; returns the steps a resume continues from (empty for a new run)."""
     run_dir = Path(opts.out)
     inputs = [d for d in opts.data if Path(d).exists()] + ([opts.dataset[1]] if opts.dataset else [])
+    inputs += [x for x in (opts.split, opts.config_file) if x]
+    if opts.teacher and not opts.resume:  # a new run (or its replacement) may not delete the teacher it reads
+        inputs.append(opts.teacher)
     holds_run = (run_dir / "config.toml").is_file()
     if opts.resume:
         check_apart_from_inputs(run_dir, inputs)
@@ -160,18 +163,79 @@ def prepare_run_dir(opts: TrainOptions) -> dict[str, int]:
     return {}
 
 
-def start_run_dir(opts: TrainOptions) -> None:
-    """Create (or, with ``--overwrite``, empty) the run folder checked by :func:`prepare_run_dir`, marked as
-    written by this tool; a resumed run's folder is kept as it is."""
+@dataclass
+class RunStart:
+    """What :func:`start_run_dir` did, so that a run that fails or is interrupted before its first checkpoint
+    leaves the folder as it found it (:meth:`undo`): ``created`` the folder is new; ``replaced`` the hidden
+    folder holding the run that ``--overwrite`` replaces, deleted only once the new run has a checkpoint."""
+
+    run_dir: Path
+    created: bool
+    replaced: Path | None = None
+    resumed: bool = False
+
+    def commit(self) -> None:
+        """The new run has written a checkpoint: the replaced run goes for good."""
+        if self.replaced is not None:
+            logger.warning("--overwrite: the replaced run (%s) is deleted now", self.replaced)
+            shutil.rmtree(self.replaced, ignore_errors=True)
+            self.replaced = None
+
+    def undo(self) -> str:
+        """Remove what this start wrote (a resumed run is left as it is); returns what the user now has."""
+        if self.resumed:
+            return f"{self.run_dir}: the run is as its last checkpoint left it; continue with --resume"
+        if any(self.run_dir.glob("checkpoints/*.pt")) and self.replaced is None:
+            return f"the checkpoints written so far are kept in {self.run_dir / 'checkpoints'}; continue with --resume"
+        if self.created or self.replaced is not None:
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+        if self.replaced is not None:
+            os.rename(self.replaced, self.run_dir)
+            return f"no checkpoint was written; {self.run_dir} holds the earlier run again, as it was"
+        return (
+            f"no checkpoint was written, so nothing was kept ({self.run_dir} is removed); start the run again"
+        )
+
+
+def start_run_dir(opts: TrainOptions) -> RunStart:
+    """Create the run folder checked by :func:`prepare_run_dir`, marked as written by this tool. With
+    ``--overwrite`` the old run is moved aside (hidden, beside it) until the new one writes its first
+    checkpoint (:class:`RunStart`); a resumed run's folder is kept as it is."""
     run_dir = Path(opts.out)
+    start = RunStart(run_dir, created=not run_dir.exists(), resumed=opts.resume)
     if not opts.resume and run_dir.is_dir() and any(run_dir.iterdir()):
-        logger.warning("--overwrite: removing the run in %s", run_dir)
-        shutil.rmtree(run_dir)
+        start.replaced = run_dir.with_name(f".{run_dir.name}.replaced-{os.getpid()}")
+        logger.warning(
+            "--overwrite: the run in %s is replaced; it is kept aside (%s) until the new run's first checkpoint",
+            run_dir,
+            start.replaced.name,
+        )
+        os.rename(run_dir, start.replaced)
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / MARKER).exists():
         write_marker(run_dir, WRITTEN_BY)
     if opts.teacher:  # a resumed student-only run finds its teacher again
         write_text_atomic(run_dir / TEACHER_FILE, f"{Path(opts.teacher).resolve()}\n")
+    return start
+
+
+def student_teacher_path(opts: TrainOptions, cfg: TrainConfig) -> Path | None:
+    """The teacher checkpoint a student stage without a teacher stage needs (None: it needs none); a
+    TrainingError naming what is missing, before anything is written."""
+    if opts.stage != "student" or not (cfg.loss.cross_teaching > 0 or cfg.model.pose_init == "teacher"):
+        return None
+    run_dir = Path(opts.out)
+    path = Path(opts.teacher) if opts.teacher else run_dir / "checkpoints" / "teacher.pt"
+    recorded = run_dir / TEACHER_FILE
+    if not opts.teacher and not path.is_file() and opts.resume and recorded.is_file():
+        path = Path(recorded.read_text().strip())
+        logger.info("resuming with the teacher the run was started with: %s", path)
+    if not path.is_file():
+        raise TrainingError(
+            f"{path}: teacher checkpoint not found; --stage student needs one: pass --teacher CKPT (on "
+            "--resume, the one the run was started with)"
+        )
+    return path
 
 
 def truncate_log(path: Path, steps: dict[str, int]) -> None:
@@ -233,8 +297,26 @@ def run_training(opts: TrainOptions) -> dict:
     np.random.seed(cfg.seed + d.rank)
     sequences = training_data(opts, cfg)
     dataset = build_dataset(sequences, cfg)
+    # everything that can fail is checked before the run folder is touched: the teacher too
+    teacher_path = student_teacher_path(opts, cfg)
+    teacher = load_teacher(teacher_path, cfg, device) if teacher_path is not None else None
+    start = RunStart(run_dir, created=False, resumed=True)
     if d.main:
-        start_run_dir(opts)
+        start = start_run_dir(opts)
+    try:
+        return _train(opts, cfg, d, device, run_dir, sequences, dataset, teacher, start)
+    except BaseException as e:
+        if d.main:
+            what = start.undo()
+            if isinstance(e, KeyboardInterrupt | HybridError):
+                e.args = (f"{e.args[0]}; {what}" if e.args else what, *e.args[1:])
+            else:
+                logger.error("%s", what)
+        raise
+
+
+def _train(opts, cfg, d, device, run_dir, sequences, dataset, teacher, start: RunStart) -> dict:
+    if d.main:
         write_text_atomic(run_dir / "config.toml", to_toml(cfg))
         logger.info(
             "%d sequences, %d samples, device %s, %d process(es)",
@@ -244,22 +326,10 @@ def run_training(opts: TrainOptions) -> dict:
             d.world,
         )
     loop = Loop(run_dir, cfg, d, device, dataset)
-    teacher = None
+    loop.after_save = start.commit
     if opts.stage in ("teacher", "all"):
         teacher = train_teacher(loop, cfg, opts.resume)
     if opts.stage in ("student", "all"):
-        if teacher is None and (cfg.loss.cross_teaching > 0 or cfg.model.pose_init == "teacher"):
-            path = Path(opts.teacher) if opts.teacher else run_dir / "checkpoints" / "teacher.pt"
-            recorded = run_dir / TEACHER_FILE
-            if not opts.teacher and not path.is_file() and opts.resume and recorded.is_file():
-                path = Path(recorded.read_text().strip())
-                logger.info("resuming with the teacher the run was started with: %s", path)
-            if not opts.teacher and not path.is_file():
-                raise TrainingError(
-                    f"{path}: this run has no teacher of its own; pass --teacher CKPT (on --resume, the one "
-                    "the run was started with)"
-                )
-            teacher = load_teacher(path, cfg, device)
         final = train_student(loop, cfg, opts.resume, teacher)
     else:
         final = teacher

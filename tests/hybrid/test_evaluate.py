@@ -210,8 +210,8 @@ def test_colmap_on_the_default_low_texture_scene_reports_registration_and_gap(ev
     assert f"COLMAP: registered {c['registered']} of {N} frames" in printed.out
     if c["ok"]:
         assert rc_code == 0 and "COLMAP vs ground truth" in html and c["vs_gt"]["rmse"] > 0
-    else:  # failure: said, recorded, the network's metrics kept, exit status 2
-        assert rc_code == 2 and c["error"] and "COLMAP check failed" in printed.err
+    else:  # a measured outcome: said, recorded, the network's metrics kept, exit status 0
+        assert rc_code == 0 and c["error"] and "WARNING: COLMAP could not be compared" in printed.err
         assert m["abs_rel"]["mean"] > 0 and "pose" in m
 
 
@@ -224,9 +224,15 @@ def test_a_colmap_failure_is_recorded_and_keeps_the_network_results(evaluated, t
         raise SfmError("COLMAP registered no frame: 10 images, 12 SIFT features per image; too few features")
 
     monkeypatch.setattr(colmap_check_module, "colmap_sequence", fails)
-    assert ev.main([str(copy), "--gt", str(seq), "--colmap", "--views", "", "--quiet"]) == 2
-    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
-    assert len(err) == 1 and "COLMAP registered no frame" in err[0]
+    assert ev.main([str(copy), "--gt", str(seq), "--colmap", "--views", "", "--quiet"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert not any(ln.startswith("error:") for ln in err)
+    warned = [ln for ln in err if ln.startswith("WARNING: COLMAP could not be compared")]
+    assert (
+        len(warned) == 1
+        and "COLMAP registered no frame" in warned[0]
+        and "colmap.registered = 0" in warned[0]
+    )
     m = json.loads((copy / "metrics.json").read_text())
     assert (
         m["colmap"]["ok"] is False
