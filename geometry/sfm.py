@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import re
-import shutil
+import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -391,10 +391,9 @@ def run_colmap(
         if min_model_size is None:
             min_model_size = max(3, min(10, n // 2))
         options = _mapping_options(num_threads, seed, min_model_size, init_min_tri_angle, self_calibrate)
-        sparse_dir = work_dir / "sparse"
-        if sparse_dir.exists():
-            shutil.rmtree(sparse_dir)
-        sparse_dir.mkdir(parents=True)
+        # a fresh folder each call (several camera models may be tried in one work folder), deleted with it
+        work_dir.mkdir(parents=True, exist_ok=True)
+        sparse_dir = Path(tempfile.mkdtemp(prefix="sparse-", dir=work_dir))
         models = pycolmap.incremental_mapping(database_path, image_dir, sparse_dir, options=options)
         models = {k: m for k, m in models.items() if m.num_reg_images() > 0}
         if not models:

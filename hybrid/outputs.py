@@ -44,6 +44,9 @@ __all__ = [
     "write_marker",
     "temporary_output",
     "finish_output",
+    "scratch_dir",
+    "remove_tree",
+    "remove_created_output",
 ]
 
 logger = logging.getLogger(__name__)
@@ -227,11 +230,50 @@ def check_replaceable(out: Path, marker: dict, written_by: str, flag: str = "--o
         )
 
 
+_SCRATCH: set[Path] = set()  # work folders this process made (scratch_dir), which remove_tree may delete
+
+
+def scratch_dir(path: str | os.PathLike) -> Path:
+    """Create the work folder ``path`` (it must not exist yet) and register it as this tool's own, so that
+    :func:`remove_tree` may delete it later."""
+    path = Path(path)
+    path.mkdir(parents=True)
+    _SCRATCH.add(path.absolute())
+    return path
+
+
+def remove_tree(path: str | os.PathLike) -> None:
+    """The one place the library deletes a folder tree. Only what this tool made itself goes: a hidden
+    temporary output, a replaced output or a partial start beside its target (names starting with ``.``),
+    a folder registered by :func:`scratch_dir`, or a training run this process created (``created``, with
+    its marker); anything else is an OutputError."""
+    path = Path(path).absolute()
+    if not path.exists():
+        return
+    ours = path.name.startswith(".") or path in _SCRATCH or any(p in _SCRATCH for p in path.parents)
+    if not ours:
+        raise OutputError(f"{path}: not a folder this tool made for its own work; it is not deleted")
+    shutil.rmtree(path, ignore_errors=True)
+    _SCRATCH.discard(path)
+
+
+def remove_created_output(path: str | os.PathLike, written_by: str) -> None:
+    """Delete an output folder that this process created (it carries ``written_by``'s marker and nothing
+    beyond that command's layout): a training start undone."""
+    path = Path(path).absolute()
+    marker = read_marker(path)
+    if marker is None or marker.get("written_by") != written_by or foreign_files(path, written_by):
+        raise OutputError(f"{path}: holds more than this start wrote; it is left as it is")
+    _SCRATCH.add(path)
+    remove_tree(path)
+
+
 def temporary_output(path: str | os.PathLike) -> Path:
     """A new hidden folder beside ``path`` to build the output in (removed by the caller on failure)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    _SCRATCH.add(tmp.absolute())
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)
@@ -266,5 +308,5 @@ def finish_output(tmp: Path, path: str | os.PathLike, written_by: str) -> Path:
         os.rename(path, old)
     os.rename(tmp, path)
     if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        remove_tree(old)
     return path

@@ -32,3 +32,29 @@ def sinus_dir(shared_dir: Path) -> Path:
     if not path.is_dir():
         pytest.skip(f"{path} is not present")
     return path
+
+
+def save_smoke_checkpoints(folder: Path, step: int = 0, seed: int = 0) -> tuple[Path, Path]:
+    """``folder/student.pt`` and ``folder/teacher.pt``: freshly initialised smoke-preset networks saved as
+    ``hybrid.train`` saves them (kind, step, config, weights, the student's depth range)."""
+    import torch
+
+    from hybrid.checkpoint import save_checkpoint
+    from hybrid.config import config_to_dict, make_config
+    from hybrid.models import build_student, build_teacher
+
+    cfg = make_config("smoke")
+    torch.manual_seed(seed)
+    student, teacher = build_student(cfg), build_teacher(cfg)
+    r = student.depth_net.cost_volume.depth_range
+    common = {"config": config_to_dict(cfg), "step": step, "stage": "", "epoch": 0}
+    payload = {
+        "kind": "student",
+        "model": student.state_dict(),
+        "depth_range": [float(r.d_min), float(r.d_max)],
+    }
+    s = save_checkpoint(Path(folder) / "student.pt", {**payload, **common})
+    t = save_checkpoint(
+        Path(folder) / "teacher.pt", {"kind": "teacher", "model": teacher.state_dict(), **common}
+    )
+    return s, t

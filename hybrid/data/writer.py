@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import weakref
 from collections.abc import Iterable
 from collections.abc import Sequence as SequenceABC
@@ -16,7 +15,7 @@ import numpy as np
 from geometry.camera import write_tum
 from hybrid.data.files import MASK_NAME
 from hybrid.errors import SequenceError
-from hybrid.outputs import check_output, finish_output, temporary_output
+from hybrid.outputs import check_output, finish_output, remove_tree, temporary_output
 
 __all__ = ["SequenceWriter", "write_sequence"]
 
@@ -71,7 +70,7 @@ class SequenceWriter:
             raise SequenceError(f"{self.path}: mask must be H,W, got {self.mask.shape}")
         self._tmp = temporary_output(self.path)
         # Deletes the temporary folder if this writer is dropped without close() (e.g. an uncaught error).
-        self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._tmp), ignore_errors=True)
+        self._cleanup = weakref.finalize(self, remove_tree, self._tmp)
         (self._tmp / "images").mkdir()
         self._count = 0
         self._size: tuple[int, int] | None = None

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -43,6 +42,7 @@ from hybrid.outputs import (
     check_output,
     check_writable,
     finish_output,
+    remove_tree,
     temporary_output,
 )
 from hybrid.reconstruction.frames import plan_frames
@@ -458,6 +458,6 @@ def evaluate_dataset(opts: DatasetEvalOptions, predictor: Predictor | None = Non
             np.savez_compressed(tmp / f"predictions_V{v}.npz", data=stack.astype(np.float32))
         finish_output(tmp, opts.out, WRITTEN_BY)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_tree(tmp)
         raise
     return metrics

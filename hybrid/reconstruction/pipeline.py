@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import copy
 import logging
-import shutil
 import time
 from contextlib import closing
 from dataclasses import dataclass, replace
@@ -49,7 +48,7 @@ from hybrid.data.sequence import Sequence
 from hybrid.errors import ReconstructionError
 from hybrid.io import write_json
 from hybrid.models import UNTRAINED_WARNING, LoadedModel, default_weights_path, load_model, pick_device
-from hybrid.outputs import check_output, finish_output, temporary_output
+from hybrid.outputs import check_output, finish_output, remove_tree, scratch_dir, temporary_output
 from hybrid.reconstruction.frames import FramePlan, frame_names, plan_frames
 from hybrid.reconstruction.intrinsics import estimate_intrinsics
 from hybrid.reconstruction.odometry import POSE_SOURCES, depth_odometry
@@ -220,8 +219,8 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         intrinsics = {"source": "intrinsics given with the sequence"}
         if seq.K is None:
             logger.info("estimating intrinsics with COLMAP self-calibration (--estimate-intrinsics)")
-            K_est, est = estimate_intrinsics(seq, tmp / "_intrinsics")
-            shutil.rmtree(tmp / "_intrinsics", ignore_errors=True)
+            K_est, est = estimate_intrinsics(seq, scratch_dir(tmp / "_intrinsics"))
+            remove_tree(tmp / "_intrinsics")
             intrinsics = {"source": "ESTIMATED by " + est["method"], **est}
             by = (
                 "the field-of-view prior (COLMAP self-calibration failed)"
@@ -250,7 +249,7 @@ def reconstruct(opts: ReconstructOptions) -> dict:
         )
         finish_output(tmp, out, WRITTEN_BY)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_tree(tmp)
         raise
     logger.info("wrote %s", out)
     info["out"] = str(out)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import copy
 import logging
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +39,7 @@ from hybrid.data.sequence import Sequence
 from hybrid.data.sfm_anchor import sfm_anchor
 from hybrid.errors import TrainingError
 from hybrid.models import load_teacher, loss_weights
+from hybrid.outputs import remove_tree, scratch_dir
 from hybrid.training.loop import Dist, Loop, total_steps
 from hybrid.training.run import TEACHER_FILE, build_dataset
 from hybrid.training.stages import StudentStep
@@ -233,13 +233,13 @@ def _with_sfm_anchor(
     logger.info("reconstructing the sequence with COLMAP for the adaptation's pose and depth targets")
     t0 = time.perf_counter()
     try:
-        anchor = sfm_anchor(seq, net.K, (net.width, net.height), work_dir)
+        anchor = sfm_anchor(seq, net.K, (net.width, net.height), scratch_dir(work_dir))
     except SfmError as e:
         notes.append(f"COLMAP could not reconstruct the sequence ({e}); adapted without its poses and depths")
         logger.warning(notes[-1])
         return cfg, build_dataset([seq], cfg), None
     finally:
-        shutil.rmtree(work_dir, ignore_errors=True)
+        remove_tree(work_dir)
     stats = {**anchor.stats, "seconds": time.perf_counter() - t0}
     found, *warnings = sfm_notes(stats)
     for warning in warnings:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +37,15 @@ from hybrid.data.sources import load_sequences
 from hybrid.errors import HybridError, TrainingError
 from hybrid.io import write_json
 from hybrid.models import load_teacher, pick_device
-from hybrid.outputs import MARKER, check_apart_from_inputs, check_output, check_writable, write_marker
+from hybrid.outputs import (
+    MARKER,
+    check_apart_from_inputs,
+    check_output,
+    check_writable,
+    remove_created_output,
+    remove_tree,
+    write_marker,
+)
 from hybrid.training.loop import Dist, Loop, init_distributed, weights_digest
 from hybrid.training.stages import train_student, train_teacher
 
@@ -173,12 +180,13 @@ class RunStart:
     created: bool
     replaced: Path | None = None
     resumed: bool = False
+    was_empty: bool = False  # the folder existed, empty: it is emptied again
 
     def commit(self) -> None:
         """The new run has written a checkpoint: the replaced run goes for good."""
         if self.replaced is not None:
             logger.warning("--overwrite: the replaced run (%s) is deleted now", self.replaced)
-            shutil.rmtree(self.replaced, ignore_errors=True)
+            remove_tree(self.replaced)
             self.replaced = None
 
     def undo(self) -> str:
@@ -187,8 +195,11 @@ class RunStart:
             return f"{self.run_dir}: the run is as its last checkpoint left it; continue with --resume"
         if any(self.run_dir.glob("checkpoints/*.pt")) and self.replaced is None:
             return f"the checkpoints written so far are kept in {self.run_dir / 'checkpoints'}; continue with --resume"
-        if self.created or self.replaced is not None:
-            shutil.rmtree(self.run_dir, ignore_errors=True)
+        if self.created or self.replaced is not None or self.was_empty:
+            remove_created_output(self.run_dir, WRITTEN_BY)
+        if self.was_empty:
+            self.run_dir.mkdir()
+            return f"no checkpoint was written; {self.run_dir} is empty again, as it was"
         if self.replaced is not None:
             os.rename(self.replaced, self.run_dir)
             return f"no checkpoint was written; {self.run_dir} holds the earlier run again, as it was"
@@ -203,6 +214,7 @@ def start_run_dir(opts: TrainOptions) -> RunStart:
     checkpoint (:class:`RunStart`); a resumed run's folder is kept as it is."""
     run_dir = Path(opts.out)
     start = RunStart(run_dir, created=not run_dir.exists(), resumed=opts.resume)
+    start.was_empty = run_dir.is_dir() and not any(run_dir.iterdir())
     if not opts.resume and run_dir.is_dir() and any(run_dir.iterdir()):
         start.replaced = run_dir.with_name(f".{run_dir.name}.replaced-{os.getpid()}")
         logger.warning(

@@ -35,6 +35,7 @@ from hybrid.data.sequence import Sequence
 from hybrid.data.synthetic import generate_sequence
 from hybrid.models import build_student, build_teacher
 from hybrid.training import run
+from tests.conftest import save_smoke_checkpoints
 
 
 @pytest.fixture(scope="module")
@@ -470,24 +471,8 @@ def test_default_weights_packs_scores_and_writes_the_card(tmp_path):
     from experiments import default_weights
     from hybrid.checkpoint import file_sha256
 
-    cfg = make_config("smoke")  # the remake insists on the preset's exact config
-    torch.manual_seed(0)
-    student, teacher = build_student(cfg), build_teacher(cfg)
-    r = student.depth_net.cost_volume.depth_range
-    common = {"config": config_to_dict(cfg), "step": 3}
     run_dir = tmp_path / "run"
-    save_checkpoint(
-        run_dir / "checkpoints" / "student.pt",
-        {
-            "kind": "student",
-            "model": student.state_dict(),
-            "depth_range": [float(r.d_min), float(r.d_max)],
-            **common,
-        },
-    )
-    save_checkpoint(
-        run_dir / "checkpoints" / "teacher.pt", {"kind": "teacher", "model": teacher.state_dict(), **common}
-    )
+    save_smoke_checkpoints(run_dir / "checkpoints", step=3)  # the remake insists on the preset's exact config
     weights_dir = tmp_path / "weights"
     args = ["--run", str(run_dir), "--weights-dir", str(weights_dir), "--preset", "smoke", "--quick"]
     args += ["--figure", str(tmp_path / "demo.png")]

@@ -17,13 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from hybrid.checkpoint import save_checkpoint
-from hybrid.config import config_to_dict, make_config, to_toml
+from hybrid.config import make_config, to_toml
 from hybrid.data.synthetic import generate_sequence
-from hybrid.models import build_student, build_teacher
 from hybrid.outputs import MARKER, write_marker
+from tests.conftest import save_smoke_checkpoints
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
@@ -63,28 +61,11 @@ def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("bad")
     seq = root / "seq"
     generate_sequence(seq, scene="lumen", frames=8, size=(64, 64), seed=0)
-    cfg = make_config("smoke")
-    torch.manual_seed(0)
-    student, teacher = build_student(cfg), build_teacher(cfg)
-    r = student.depth_net.cost_volume.depth_range
-    common = {"config": config_to_dict(cfg), "step": 4, "stage": "", "epoch": 0}
     run_dir = root / "run"
-    (run_dir / "checkpoints").mkdir(parents=True)
+    student, _ = save_smoke_checkpoints(run_dir / "checkpoints", step=4)
     write_marker(run_dir, "hybrid.train")
-    (run_dir / "config.toml").write_text(to_toml(cfg))
+    (run_dir / "config.toml").write_text(to_toml(make_config("smoke")))
     (run_dir / "log.jsonl").write_text('{"stage": "student", "step": 4}\n')
-    save_checkpoint(
-        run_dir / "checkpoints" / "student.pt",
-        {
-            "kind": "student",
-            "model": student.state_dict(),
-            "depth_range": [float(r.d_min), float(r.d_max)],
-            **common,
-        },
-    )
-    save_checkpoint(
-        run_dir / "checkpoints" / "teacher.pt", {"kind": "teacher", "model": teacher.state_dict(), **common}
-    )
     return root, seq, run_dir
 
 
@@ -359,3 +340,47 @@ def test_reconstruct_refuses_values_and_combinations_before_any_work(world, tmp_
     ckpt = run_dir / "checkpoints" / "student.pt"
     refused(run("hybrid.reconstruct", seq, "--checkpoint", ckpt, "--out", out, *extra, "--quiet"), phrase)
     assert not out.exists() and not leftovers(tmp_path) and digest(seq, run_dir) == before
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The rules themselves (in-process)
+# ----------------------------------------------------------------------------------------------------------
+def test_remove_tree_deletes_only_what_the_tool_made(tmp_path):
+    from hybrid.errors import OutputError
+    from hybrid.outputs import remove_tree, scratch_dir, temporary_output
+
+    mine = tmp_path / "my_data"
+    mine.mkdir()
+    (mine / "a.txt").write_text("x")
+    with pytest.raises(OutputError, match="not a folder this tool made"):
+        remove_tree(mine)
+    assert (mine / "a.txt").is_file()
+    work = scratch_dir(tmp_path / "work")
+    (work / "inner").mkdir()
+    remove_tree(work / "inner")  # inside a registered work folder
+    remove_tree(work)
+    tmp = temporary_output(tmp_path / "out")
+    (tmp / "f").write_text("y")
+    remove_tree(tmp)
+    assert not work.exists() and not tmp.exists()
+    with pytest.raises(FileExistsError):  # an existing folder is never adopted as scratch
+        scratch_dir(mine)
+
+
+def test_a_reconstruction_and_its_evaluation_hold_only_their_layout(world, tmp_path):
+    from hybrid.evaluation.pipeline import EvaluateOptions, evaluate
+    from hybrid.outputs import foreign_files
+    from hybrid.reconstruction.pipeline import ReconstructOptions, reconstruct
+
+    _, seq, run_dir = world
+    out = tmp_path / "rec"
+    ckpt = run_dir / "checkpoints" / "student.pt"
+    reconstruct(
+        ReconstructOptions(sequence=seq, out=out, checkpoint=ckpt, max_frames=5, adapt=1, progress=False)
+    )
+    evaluate(EvaluateOptions(reconstruction=out, gt=seq, sweep=(1,), progress=False))
+    assert (out / "adapt" / "student.pt").is_file() and (out / "metrics.json").is_file()
+    assert foreign_files(out, "hybrid.reconstruct") == []
+    assert foreign_files(seq, "hybrid.synth") == []
+    (out / "notes.txt").write_text("mine")
+    assert foreign_files(out, "hybrid.reconstruct") == ["notes.txt"]

@@ -72,6 +72,10 @@ def test_resume_continues_exactly(tmp_path):
     wa = load_checkpoint(full / "checkpoints" / "student.pt")["model"]
     wb = load_checkpoint(part / "checkpoints" / "student.pt")["model"]
     assert all(torch.allclose(wa[k].float(), wb[k].float(), atol=1e-5) for k in wa)
+    # a run holds only what hybrid.train writes there, so --overwrite may replace it
+    from hybrid.outputs import foreign_files
+
+    assert foreign_files(full, "hybrid.train") == [] and foreign_files(part, "hybrid.train") == []
 
 
 @pytest.mark.slow
