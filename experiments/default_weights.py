@@ -233,11 +233,13 @@ def demo_figure(seq_dir: Path, rec_dir: Path, out: Path, frames: tuple[int, ...]
     return out
 
 
-def network_speed(model, size: tuple[int, int], repeats: int = 3, frames: int = FRAMES) -> dict:
-    """Frames/s of the streaming network alone at each V on a rendered sequence (best of ``repeats``)."""
+def network_speed(model, size: tuple[int, int], repeats: int = 5, frames: int = FRAMES) -> dict:
+    """Frames/s of the streaming network alone at each V on a rendered sequence (best of ``repeats``, after
+    one pass to warm up)."""
     seq = render_sequence(scene="lumen", frames=frames, size=size, seed=HELD_OUT_SEEDS[0])
     out = {}
     with torch.no_grad():
+        predict(model, seq, max(VIEWS) - 1)
         for v in VIEWS:
             best = np.inf
             for _ in range(repeats):
@@ -305,7 +307,15 @@ def main(argv: list[str] | None = None) -> dict:
         default=ROOT / "docs" / "images" / "default_weights_demo.png",
         help="the picture of make demo's frames, true depth and the default weights' depth",
     )
+    p.add_argument(
+        "--only",
+        choices=["speed", "card"],
+        help="refresh one part of the shipped figures from default.json (speed: measure it again; card: "
+        "rewrite MODEL_CARD.md) without retraining or rescoring",
+    )
     args = p.parse_args(argv)
+    if args.only:
+        return refresh(args)
     frames, n_seq = (4, 2) if args.quick else (FRAMES, None)
     check, demo_spec = (
         ({**CHECK_SEQUENCE, "frames": 4}, {**DEMO_SEQUENCE, "frames": 4, "size": [160, 128]})
@@ -389,6 +399,21 @@ def main(argv: list[str] | None = None) -> dict:
     return figures
 
 
+def refresh(args: argparse.Namespace) -> dict:
+    """``--only``: the shipped figures with one part measured again (speed) or the card rewritten."""
+    path = args.weights_dir / "default.json"
+    figures = json.loads(path.read_text())
+    if args.only == "speed":
+        torch.set_num_threads(args.threads)
+        shipped = load_student(args.weights_dir / "default.pt")
+        figures["speed"] = network_speed(shipped.model, (shipped.cfg.data.width, shipped.cfg.data.height))
+        figures["measured_on"] = {**figures["measured_on"], "speed": platform_summary()}
+        write_json(path, figures)
+    (args.weights_dir / "MODEL_CARD.md").write_text(model_card(figures), encoding="utf-8")
+    print(f"wrote {path.name if args.only == 'speed' else ''} {args.weights_dir / 'MODEL_CARD.md'}")
+    return figures
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The card
 # ----------------------------------------------------------------------------------------------------------
@@ -436,9 +461,9 @@ def _anchor_paragraph(real: dict) -> list[str]:
     if "teacher" in after and "self" in after:
         t, s = after["teacher"]["abs_rel"], after["self"]["abs_rel"]
         verdict = (
-            f"The unadapted student as anchor scores {s:.3f} against the teacher's {t:.3f}"
-            + (" (within 0.003)" if abs(s - t) <= 0.003 else f" ({100 * (s / t - 1):+.1f}%)")
-            + ". "
+            f"With the unadapted student as anchor, sparse Abs Rel is {s:.3f}, against {t:.3f} with the "
+            f"teacher ({100 * (s / t - 1):+.1f}%); "
+            + ("the shipped default loses nothing by it. " if s <= t + 0.003 else "the teacher would help. ")
         )
     else:
         verdict = ""

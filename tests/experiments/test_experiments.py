@@ -478,7 +478,8 @@ def test_default_weights_packs_scores_and_writes_the_card(tmp_path):
     args += ["--figure", str(tmp_path / "demo.png")]
     with pytest.raises(SystemExit, match="--trained-at"):  # a run made by hand must name its commit
         default_weights.main(args + ["--threads", "1"])
-    figures = default_weights.main(args + ["--trained-at", "0123abc", "--threads", "1", "--adapt-seeds", "0"])
+    # the real sinus part is experiments.real_adaptation's, smoke-tested on its own; its card rows below
+    figures = default_weights.main(args + ["--trained-at", "0123abc", "--threads", "1", "--no-real"])
     written = _written(weights_dir / "default.json")
     assert (
         written["weights"]["sha256"]
@@ -501,6 +502,23 @@ def test_default_weights_packs_scores_and_writes_the_card(tmp_path):
     card = (weights_dir / "MODEL_CARD.md").read_text()
     assert written["weights"]["sha256"] in card and "0123abc" in card
     assert f"{rows['V=2 student']['abs_rel']:.4f}" in card
-    if written.get("real"):
-        assert set(written["real"]["after"]) == {"teacher", "self", "none"}
-        assert "unadapted student" in card
+    assert "real sinus" not in card
+    # the card's real rows, from figures shaped as real_figures writes them
+    entry = {"abs_rel": 0.05, "abs_rel_range": [0.04, 0.06], "ate_over_path": 0.013, "seconds": 300.0}
+    real = {
+        "sequence": "sinus-liu-seg13",
+        "seeds": [0, 1],
+        "steps": 200,
+        "frames": None,
+        "before": {**entry, "abs_rel": 0.084},
+        "constant_abs_rel": 0.109,
+        "colmap_depth_abs_rel": 0.058,
+        "after": {"teacher": {**entry, "abs_rel": 0.042}, "self": {**entry, "abs_rel": 0.039}, "none": entry},
+    }
+    card = default_weights.model_card({**written, "real": real})
+    assert "As shipped: **0.084**" in card
+    assert "| the unadapted student (`self`) | 0.039 (0.040-0.060) | 1.30% | 300 |" in card
+    assert (
+        "sparse Abs Rel is 0.039, against 0.042 with the teacher (-7.1%); the shipped default loses nothing"
+        in card
+    )

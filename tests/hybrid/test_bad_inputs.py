@@ -69,6 +69,18 @@ def world(tmp_path_factory):
     return root, seq, run_dir
 
 
+@pytest.fixture(scope="module")
+def reconstruction(world):
+    """A reconstruction of the world's sequence (made in-process: the set-up is not what is tested)."""
+    from hybrid.reconstruction.pipeline import ReconstructOptions, reconstruct
+
+    root, seq, run_dir = world
+    out = root / "rec"
+    ckpt = run_dir / "checkpoints" / "student.pt"
+    reconstruct(ReconstructOptions(sequence=seq, out=out, checkpoint=ckpt, max_frames=8, progress=False))
+    return out
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Checkpoints and other files a command reads are inputs
 # ----------------------------------------------------------------------------------------------------------
@@ -143,12 +155,13 @@ def test_reconstruct_overwrite_never_replaces_a_rendered_sequence(world, tmp_pat
     assert digest(other, seq) == before and not leftovers(tmp_path)
 
 
-def test_overwrite_refuses_a_reconstruction_holding_a_users_file(world, tmp_path):
+def test_overwrite_refuses_a_reconstruction_holding_a_users_file(world, reconstruction, tmp_path):
+    import shutil
+
     _, seq, run_dir = world
     out = tmp_path / "rec"
+    shutil.copytree(reconstruction, out)
     ckpt = run_dir / "checkpoints" / "student.pt"
-    first = run("hybrid.reconstruct", seq, "--checkpoint", ckpt, "--out", out, "--frames", "3", "--quiet")
-    assert first.returncode == 0, first.stderr[-2000:]
     (out / "my_notes.txt").write_text("measurements I made by hand")
     before = digest(out)
     proc = run("hybrid.reconstruct", seq, "--checkpoint", ckpt, "--out", out, "--frames", "3", "--overwrite")
@@ -181,11 +194,17 @@ def test_export_depth_never_replaces_an_existing_file_silently(tmp_path):
     refused(run("hybrid.data", *args), "pass --overwrite")
     refused(run("hybrid.data", *args, "--overwrite"), "not written by hybrid.data export-depth")
     assert digest(theirs) == before
+    # its own export is replaced with --overwrite only
+    from hybrid.data.datasets import get_dataset, read_split
+    from hybrid.evaluation.datasets import export_depth
+
     ours = tmp_path / "ours.npz"
-    args[-2] = ours
-    assert run("hybrid.data", *args).returncode == 0
-    refused(run("hybrid.data", *args), "pass --overwrite")
-    assert run("hybrid.data", *args, "--overwrite").returncode == 0
+    scared_ds, entries = get_dataset("scared"), read_split(split)
+    export_depth(scared_ds, scared, entries, ours, progress=False)
+    refused(run("hybrid.data", *args[:-2], ours, "--quiet"), "pass --overwrite")
+    export_depth(scared_ds, scared, entries, ours, progress=False, overwrite=True)
+    with pytest.raises(Exception, match="lies inside"):  # nor may the export land inside the dataset
+        export_depth(scared_ds, scared, entries, scared / "gt.npz", progress=False)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -296,15 +315,15 @@ def test_a_truncated_jpeg_is_refused(world, tmp_path):
         ("3 nan 0 0 0 0 0 1", "poses.txt:5: not finite"),
     ],
 )
-def test_ground_truth_poses_that_are_no_poses_are_refused_by_file_and_line(world, tmp_path, line, phrase):
+def test_ground_truth_poses_that_are_no_poses_are_refused_by_file_and_line(
+    world, reconstruction, tmp_path, line, phrase
+):
     root, seq, run_dir = world
     gt = _copy_sequence(seq, tmp_path / "gt")
     lines = (gt / "poses.txt").read_text().splitlines()
     lines[4] = line  # the header comment is line 1: this is frame 3
     (gt / "poses.txt").write_text("\n".join(lines) + "\n")
-    rec = tmp_path / "rec"
-    ckpt = run_dir / "checkpoints" / "student.pt"
-    assert run("hybrid.reconstruct", seq, "--checkpoint", ckpt, "--out", rec, "--quiet").returncode == 0
+    rec = reconstruction
     before = digest(rec, gt)
     refused(run("hybrid.evaluate", rec, "--gt", gt, "--views", "", "--quiet"), phrase)
     assert digest(rec, gt) == before

@@ -325,10 +325,16 @@ def test_an_existing_output_needs_overwrite_and_only_ours_is_replaced(data, tmp_
     out = tmp_path / "result"
     args = [str(seq_dir), "--checkpoint", str(ckpt), "--out", str(out), "--frames", "3", "--quiet"]
     assert rc.main(args) == 0
-    (out / "old.txt").write_text("x")
+    old_cloud = (out / "cloud.ply").stat().st_mtime_ns
     assert rc.main(args) == 2 and "--overwrite" in capsys.readouterr().err
     assert rc.main([*args, "--overwrite"]) == 0
-    assert not (out / "old.txt").exists() and (out / "cloud.ply").exists()
+    assert (out / "cloud.ply").stat().st_mtime_ns != old_cloud  # replaced
+    # a file the tool did not write there is named, and the folder is not replaced until it is gone
+    (out / "old.txt").write_text("x")
+    assert rc.main([*args, "--overwrite"]) == 2 and "old.txt" in capsys.readouterr().err
+    assert (out / "old.txt").read_text() == "x"
+    (out / "old.txt").unlink()
+    assert rc.main([*args, "--overwrite"]) == 0 and (out / "cloud.ply").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".result.")]  # no temporary folder left
     # a folder this tool did not write is never replaced, --overwrite or not
     mine = tmp_path / "mine"
