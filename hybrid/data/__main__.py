@@ -12,7 +12,9 @@ NAME is one of the registered datasets (``hybrid.data.datasets.DATASETS``).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 from hybrid.cli import EXIT_USER_ERROR, run_command, setup_logging
@@ -20,6 +22,7 @@ from hybrid.data.datasets import DATASETS, Dataset, get_dataset, read_split
 from hybrid.data.datasets.scared import TEST_FRAMES
 from hybrid.errors import SequenceError
 from hybrid.evaluation.datasets import export_depth
+from hybrid.outputs import check_apart_from_inputs
 
 EXAMPLES = """examples:
   python -m hybrid.data check scared /data/SCARED
@@ -55,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--camera", default="LowCam", help="EndoSLAM: the camera whose trajectories make the folds"
     )
+    s.add_argument(
+        "--overwrite", action="store_true", help="replace split files in --out that hold other lines"
+    )
     e = sub.add_parser(
         "export-depth", help="the split's ground-truth depth into one .npz (the anchors' format)"
     )
@@ -67,6 +73,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
+
+
+def write_splits(dataset, root: Path, out: Path, options: dict, overwrite: bool) -> dict[str, int]:
+    """The dataset's split files, made beside ``out`` and moved in only when none would replace a file of
+    other lines (unless ``overwrite``); ``out`` may not lie inside the dataset."""
+    check_apart_from_inputs(out, [root])
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _move_splits_in(dataset, root, out, options, overwrite)
+    except BaseException:
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
+
+
+def _move_splits_in(dataset, root: Path, out: Path, options: dict, overwrite: bool) -> dict[str, int]:
+    with tempfile.TemporaryDirectory(prefix=".splits-", dir=out) as tmp:
+        counts = dataset.make_splits(root, Path(tmp), **options)
+        clashes = [
+            n for n in counts if (out / n).exists() and (out / n).read_bytes() != (Path(tmp) / n).read_bytes()
+        ]
+        if clashes and not overwrite:
+            raise SequenceError(
+                f"{out}: {', '.join(clashes)} already exist(s) with other lines; pass --overwrite to replace "
+                "them, or choose another --out"
+            )
+        for n in counts:
+            os.replace(Path(tmp) / n, out / n)
+    return counts
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             options = (
                 {"camera": args.camera} if args.name == "endoslam" else {"test_frames": args.test_frames}
             )
-            counts = dataset.make_splits(args.root, args.out, **options)
+            counts = write_splits(dataset, args.root, args.out, options, args.overwrite)
             for name, n in counts.items():
                 print(f"{args.out / name}: {n} frames")
             return 0

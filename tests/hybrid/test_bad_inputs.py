@@ -207,6 +207,24 @@ def test_export_depth_never_replaces_an_existing_file_silently(tmp_path):
         export_depth(scared_ds, scared, entries, scared / "gt.npz", progress=False)
 
 
+def test_split_never_replaces_a_hand_edited_split_file(tmp_path):
+    sys.path.insert(0, str(REPO / "tests" / "hybrid" / "datasets"))
+    from scared_fixture import FIXTURE_KEYFRAMES, write_keyframe
+
+    scared = tmp_path / "scared"
+    for i, k in enumerate(FIXTURE_KEYFRAMES):
+        write_keyframe(scared, k, n_frames=3, seed=i)
+    out = tmp_path / "splits"
+    out.mkdir()
+    mine = out / "train_files.txt"
+    mine.write_text("dataset1/keyframe1\t1\tl\n")  # a user's own, hand-edited split
+    before = digest(out)
+    refused(run("hybrid.data", "split", "scared", scared, "--out", out), "train_files.txt")
+    assert digest(out) == before and not leftovers(out)
+    proc = run("hybrid.data", "split", "scared", scared, "--out", out, "--overwrite")
+    assert proc.returncode == 0 and mine.read_text() != "dataset1/keyframe1\t1\tl\n"
+
+
 # ----------------------------------------------------------------------------------------------------------
 # A run folder is created only when the run can start; a start that fails leaves nothing
 # ----------------------------------------------------------------------------------------------------------
