@@ -20,7 +20,10 @@ the direction alone costs), ``two_view`` (the classical two-view rotation and di
 ``geometry.two_view.relative_pose``, DIS flow and an essential matrix, with the true length and range) and
 ``posenet_refined`` (its pose refined by direct alignment: the gradient features of the lookup frame warped
 onto the target through the student's own single-frame depth, L1, 80 Adam steps on a 6-DoF update; its
-learned range). Each estimated row also gives the median translation-direction error in degrees.
+learned range) and ``pnp`` (PnP on DIS flow against the student's own single-frame depth of the target,
+``geometry.two_view.depth_relative_pose``; the translation is in that depth's unit, so the planes span its
+range). ``pnp_true_depth`` does the same against the true depth (PnP's bound). Each estimated row also gives
+the median translation-direction error in degrees (and the PnP rows how often PnP succeeded).
 
     python -m experiments.cost_volume_information [--sizes 128x96 320x256] [--steps 1 3] [--strides 4 2]
         [--planes 32] [--frames 12] [--poses-from STUDENT_CKPT]
@@ -39,7 +42,7 @@ from experiments.common import add_output_argument, frames_tensor, held_out_sequ
 from geometry.camera import pose_from_axis_angle, sweep_span
 from geometry.photometric import gradient_features
 from geometry.synthetic import held_out_scene
-from geometry.two_view import relative_pose
+from geometry.two_view import depth_relative_pose, relative_pose
 from geometry.warp import warp_image
 from hybrid.cli import size_argument
 from hybrid.evaluation.depth import evaluate_depth
@@ -119,7 +122,7 @@ def score(
     "posenet_direction" (its rotation and direction, the true length and range)."""
     W, H = size
     per_scene: dict[str, dict[str, list]] = {}
-    spans, direction_errors = [], []
+    spans, direction_errors, pnp_ok = [], [], []
     for i, seq in enumerate(sequences):
         scene = held_out_scene(i)
         images = frames_tensor(seq.images)
@@ -135,7 +138,24 @@ def score(
             gt = seq.depths[t]
             valid = gt[(gt > 1e-3) & (gt < 150)]
             lo, hi = float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
-            if poses == "two_view":
+            if poses in ("pnp", "pnp_true_depth"):
+                # PnP on DIS flow against a depth map of frame t: the student's own single-frame depth (what
+                # streaming inference has before its multi-frame pass) or the truth; translation in the
+                # depth's unit, so the planes span that depth map's range
+                if poses == "pnp":
+                    with torch.no_grad():
+                        d_t = student(images[t : t + 1], None, None, K[None])["depth"][0, 0].numpy()
+                else:
+                    d_t = gt.astype(np.float64)
+                est = depth_relative_pose(seq.images[t], seq.images[t - step], d_t, seq.K, seq.mask)
+                if poses == "pnp":
+                    d_valid = d_t[d_t > 0]
+                    lo, hi = float(np.percentile(d_valid, 1)), float(np.percentile(d_valid, 99))
+                T_est = est.b_from_a if est.ok else np.eye(4)
+                direction_errors.append(_direction_error_deg(T_est[:3, 3], T_true[:3, 3]))
+                pnp_ok.append(bool(est.ok))
+                T_true = T_est
+            elif poses == "two_view":
                 est = relative_pose(seq.images[t], seq.images[t - step], seq.K)  # source_from_target
                 T_est = est.b_from_a.copy()
                 T_est[:3, 3] *= np.linalg.norm(T_true[:3, 3])
@@ -184,6 +204,8 @@ def score(
     out["sweep_span_px_median"] = float(np.median(spans))
     if direction_errors:
         out["direction_error_deg_median"] = float(np.median(direction_errors))
+    if pnp_ok:
+        out["pnp_ok_fraction"] = float(np.mean(pnp_ok))
     for scene, acc in per_scene.items():
         for name in ("cv", "constant"):
             out[f"{scene}_{name}"] = evaluate_depth(acc["gt"], acc[name], max_depth=150.0)["abs_rel"]["mean"]
@@ -201,6 +223,20 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--window", type=int, default=7, help="cost aggregation window in feature pixels")
     p.add_argument("--features", nargs="+", choices=list(FEATURES), default=list(FEATURES))
     p.add_argument("--poses-from", metavar="CKPT", help="a student checkpoint: also its PoseNet's poses")
+    p.add_argument(
+        "--pose-modes",
+        nargs="+",
+        choices=[
+            "truth",
+            "posenet",
+            "posenet_direction",
+            "posenet_refined",
+            "two_view",
+            "pnp",
+            "pnp_true_depth",
+        ],
+        help="which poses (default: truth; with --poses-from all but pnp_true_depth)",
+    )
     add_output_argument(p, "cost_volume_information")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -210,8 +246,13 @@ def main(argv: list[str] | None = None) -> dict:
 
         loaded = load_student(args.poses_from)
         student = loaded.model
-        pose_modes = ["truth", "posenet", "posenet_direction", "posenet_refined", "two_view"]
+        pose_modes = ["truth", "posenet", "posenet_direction", "posenet_refined", "two_view", "pnp"]
         sizes = [(loaded.cfg.data.width, loaded.cfg.data.height)]
+    if args.pose_modes:
+        pose_modes = args.pose_modes
+    needs_student = {"posenet", "posenet_direction", "posenet_refined", "pnp"} & set(pose_modes)
+    if needs_student and student is None:
+        p.error(f"--pose-modes {' '.join(sorted(needs_student))} need(s) --poses-from STUDENT_CKPT")
     rows = []
     for size in sizes:
         sequences = held_out_sequences(tuple(size), args.frames, args.sequences)

@@ -1,14 +1,15 @@
 """Does a trained student use its cost volume, and how much depth contrast do student and teacher keep?
 
 On held-out synthetic sequences (``geometry.synthetic.HELD_OUT_SEEDS``, as benchmarks/accuracy_synthetic.py)
-with the two previous frames as lookup frames, the student's depth is scored (Abs Rel, median scaling) with
+with the two earlier frames t - step and t - 2 step as lookup frames (``--step``, default 1: the previous two),
+the student's depth is scored (Abs Rel, median scaling) with
 the cost volume built from (a) its PoseNet's poses, (b) the ground-truth poses scaled to its depth, (c) zeros.
 It also prints the learned plane range, how much the cost varies across planes per pixel (std / mean over the
 bins), the PoseNet's translations to t-1 and t-2 against the (scaled) truth, and the log-depth spread of the
 student's and the teacher's depth relative to the truth's on one lumen and one surface frame.
 
     python -m experiments.probe_cost_volume STUDENT_CKPT [--teacher TEACHER_CKPT] [--sequences 4] [--frames 20]
-        [--out experiments/results/probe_cost_volume.json]
+        [--step 1] [--out experiments/results/probe_cost_volume.json]
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--teacher")
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--step", type=int, default=1, help="lookup frames t - step and t - 2 step (default 1)")
     add_output_argument(p, "probe_cost_volume")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -42,6 +44,7 @@ def main(argv: list[str] | None = None) -> dict:
     report: dict = {
         "checkpoint": str(args.checkpoint),
         "plane_range_mm": [float(rng.d_min), float(rng.d_max)],
+        "step": args.step,
     }
     print(f"learned plane range: {float(rng.d_min):.1f} - {float(rng.d_max):.1f} mm")
     variants = {
@@ -54,8 +57,9 @@ def main(argv: list[str] | None = None) -> dict:
     for i, seq in enumerate(held_out_sequences(size, args.frames, args.sequences)):
         scene = held_out_scene(i)
         frames, K = frames_tensor(seq.images), torch.from_numpy(seq.K).float()[None]
-        for t in range(2, len(frames)):
-            target, sources = frames[t : t + 1], torch.stack([frames[t - 1], frames[t - 2]])[None]
+        k = args.step
+        for t in range(2 * k, len(frames)):
+            target, sources = frames[t : t + 1], torch.stack([frames[t - k], frames[t - 2 * k]])[None]
             with torch.no_grad():
                 posenet = torch.stack(
                     [model.pose_net.src_from_tgt(target, sources[:, j], False) for j in range(2)], 1
@@ -69,7 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
                         torch.from_numpy(
                             np.linalg.inv(seq.world_from_camera[t - j]) @ seq.world_from_camera[t]
                         )
-                        for j in (1, 2)
+                        for j in (k, 2 * k)
                     ]
                 ).float()[None]
                 truth[..., :3, 3] *= scale

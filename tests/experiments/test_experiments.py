@@ -247,8 +247,9 @@ def test_cost_volume_information_with_a_students_poses(checkpoints, tmp_path):
     args += ["--frames", "4", "--sequences", "2", "--window", "3", "--features", "gradients"]
     report = cost_volume_information.main([*args, "--out", str(out), "--threads", "1"])
     rows = report["rows"]
-    modes = ["truth", "posenet", "posenet_direction", "posenet_refined", "two_view"]
+    modes = ["truth", "posenet", "posenet_direction", "posenet_refined", "two_view", "pnp"]
     assert [r["poses"] for r in rows] == modes
+    assert 0 <= rows[5]["pnp_ok_fraction"] <= 1
     assert "direction_error_deg_median" not in rows[0]
     assert all(0 <= r["direction_error_deg_median"] <= 180 for r in rows[1:])
     assert all(r["size"] == [64, 64] for r in rows)  # the checkpoint's size, not --sizes
@@ -260,6 +261,20 @@ def test_cost_volume_information_with_a_students_poses(checkpoints, tmp_path):
     ]
     assert all(0 < v < 5 for v in truth_cv)
     assert _written(out)["poses_from"] == str(student)
+
+
+def test_cost_volume_information_pnp_against_the_true_depth_finds_the_true_pose(tmp_path):
+    """On a textured render PnP against the true depth recovers the pose: its plane sweep scores as the
+    true-pose one (same planes), which an identity pose (PnP failing everywhere) would not."""
+    out = tmp_path / "info.json"
+    args = ["--sizes", "128x96", "--steps", "3", "--strides", "4", "--planes", "16", "--frames", "6"]
+    args += ["--sequences", "2", "--window", "3", "--features", "gradients", "--pose-modes", "truth"]
+    report = cost_volume_information.main([*args, "pnp_true_depth", "--out", str(out), "--threads", "1"])
+    truth, pnp = report["rows"]
+    assert pnp["poses"] == "pnp_true_depth" and pnp["pnp_ok_fraction"] > 0.5
+    assert pnp["direction_error_deg_median"] < 20
+    for s in ("lumen", "surface"):
+        assert abs(pnp[f"{s}_cv"] - truth[f"{s}_cv"]) < 0.5 * truth[f"{s}_constant"]
 
 
 def test_cost_volume_upper_bound(tmp_path):
