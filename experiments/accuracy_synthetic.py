@@ -12,7 +12,7 @@ depth on those same frames. With V = 1 and 2 both swept, each V = 1 row is also 
 1e-3 < gt < 150 mm, clamp, 95% CIs over frames); constant depth predicts one value everywhere.
 
     python -m experiments.accuracy_synthetic CKPT [--teacher TEACHER_CKPT] [--views 1,2,3,4,5,10]
-        [--lookup 1|K|parallax] [--sequences 4] [--frames 20] [--seed-start N] [--untrained]
+        [--lookup 1|K|parallax] [--sequences 4] [--frames 20] [--test-seeds | --seed-start N] [--untrained]
         [--out experiments/results/accuracy_synthetic.json]
 """
 
@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from experiments.common import add_output_argument, frames_tensor
-from geometry.synthetic import HELD_OUT_SEEDS, held_out_scene, render_sequence
+from experiments.common import add_output_argument, bootstrap_over_sequences, frames_tensor
+from geometry.synthetic import HELD_OUT_SEEDS, TEST_SEEDS, held_out_scene, render_sequence
 from hybrid.cli import lookup_argument
 from hybrid.evaluation.depth import evaluate_depth
 from hybrid.evaluation.tables import format_table
@@ -63,6 +63,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--untrained", action="store_true", help="also score an untrained student (seed 0)")
     p.add_argument(
+        "--test-seeds",
+        action="store_true",
+        help="the test sequences (geometry.synthetic.TEST_SEEDS, never used to choose a setting) instead of "
+        "the held-out validation ones",
+    )
+    p.add_argument(
         "--seed-start",
         type=int,
         help=f"first of --sequences consecutive seeds (default: the held-out seeds {HELD_OUT_SEEDS}; 0 with "
@@ -72,10 +78,13 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     if args.views[-1] > args.frames:
         p.error(f"--views must be at most --frames ({args.frames}), got {args.views[-1]}")
-    if args.seed_start is None and args.sequences > len(HELD_OUT_SEEDS):
-        p.error(f"there are {len(HELD_OUT_SEEDS)} held-out seeds; for more sequences pass --seed-start")
+    named = TEST_SEEDS if args.test_seeds else HELD_OUT_SEEDS
+    if args.test_seeds and args.seed_start is not None:
+        p.error("--test-seeds and --seed-start choose the sequences both: give one")
+    if args.seed_start is None and args.sequences > len(named):
+        p.error(f"there are {len(named)} such seeds; for more sequences pass --seed-start")
     seeds = (
-        list(HELD_OUT_SEEDS[: args.sequences])
+        list(named[: args.sequences])
         if args.seed_start is None
         else list(range(args.seed_start, args.seed_start + args.sequences))
     )
@@ -112,7 +121,16 @@ def main(argv: list[str] | None = None) -> dict:
         keep = [k for k, s in enumerate(scenes) if only in (None, s)]
         g = [d for k in keep for d in gts[k][first:]]
         pr = [d for k in keep for d in preds[k][(name, v_model)][first:]]
-        return evaluate_depth(g, pr, max_depth=150.0)
+        out = evaluate_depth(g, pr, max_depth=150.0)
+        # and per sequence, with an interval by bootstrap over sequences
+        per = [
+            evaluate_depth(gts[k][first:], preds[k][(name, v_model)][first:], max_depth=150.0) for k in keep
+        ]
+        out["abs_rel"]["per_sequence"] = [p_["abs_rel"]["mean"] for p_ in per]
+        out["abs_rel"]["ci95_sequences"] = bootstrap_over_sequences(
+            out["abs_rel"]["per_sequence"], [p_["n_frames"] for p_ in per]
+        )
+        return out
 
     rows = []
     for v in args.views:

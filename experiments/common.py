@@ -85,3 +85,12 @@ def appearance_overrides(parser: argparse.ArgumentParser, items: Sequence[str]) 
             )
         overrides[key] = number
     return overrides
+
+
+def bootstrap_over_sequences(values, weights, draws: int = 10000, seed: int = 0) -> list[float]:
+    """95% interval of the ``weights``-weighted mean of per-sequence ``values``, resampling whole sequences
+    (consecutive frames of one sequence are not independent, so an interval over frames is too narrow)."""
+    v, w = np.asarray(values, float), np.asarray(weights, float)
+    idx = np.random.default_rng(seed).integers(0, len(v), (draws, len(v)))
+    means = (v[idx] * w[idx]).sum(1) / w[idx].sum(1)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]

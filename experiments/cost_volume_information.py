@@ -26,7 +26,7 @@ range). ``pnp_true_depth`` does the same against the true depth (PnP's bound). E
 the median translation-direction error in degrees (and the PnP rows how often PnP succeeded).
 
     python -m experiments.cost_volume_information [--sizes 128x96 320x256] [--steps 1 3] [--strides 4 2]
-        [--planes 32] [--frames 12] [--poses-from STUDENT_CKPT]
+        [--planes 32] [--frames 12] [--poses-from STUDENT_CKPT] [--pose-modes ...] [--pnp-size WxH]
         [--out experiments/results/cost_volume_information.json]
 """
 
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -117,6 +118,9 @@ def score(
     features: str,
     student=None,
     poses: str = "truth",
+    pnp_sequences=None,
+    spacing: str = "linear",
+    fixed_range: tuple[float, float] | None = None,
 ) -> dict:
     """One row. ``poses``: "truth"; with a ``student``, "posenet" (its poses, its learned range) or
     "posenet_direction" (its rotation and direction, the true length and range)."""
@@ -147,10 +151,23 @@ def score(
                         d_t = student(images[t : t + 1], None, None, K[None])["depth"][0, 0].numpy()
                 else:
                     d_t = gt.astype(np.float64)
-                est = depth_relative_pose(seq.images[t], seq.images[t - step], d_t, seq.K, seq.mask)
+                # the flow on the same frames at a higher resolution (as a video gives them), the depth
+                # map upsampled to them
+                pseq = seq if pnp_sequences is None else pnp_sequences[i]
+                d_flow = (
+                    d_t
+                    if pseq is seq
+                    else cv2.resize(d_t, pseq.images.shape[2:0:-1], interpolation=cv2.INTER_LINEAR)
+                )
+                if poses == "pnp_true_depth" and pseq is not seq:
+                    d_flow = pseq.depths[t].astype(np.float64)
+                est = depth_relative_pose(pseq.images[t], pseq.images[t - step], d_flow, pseq.K, pseq.mask)
                 if poses == "pnp":
                     d_valid = d_t[d_t > 0]
                     lo, hi = float(np.percentile(d_valid, 1)), float(np.percentile(d_valid, 99))
+                    if fixed_range is not None:  # the fixed range, brought to the student's scale
+                        s = float(np.median(d_valid)) / float(np.sqrt(fixed_range[0] * fixed_range[1]))
+                        lo, hi = fixed_range[0] * s, fixed_range[1] * s
                 T_est = est.b_from_a if est.ok else np.eye(4)
                 direction_errors.append(_direction_error_deg(T_est[:3, 3], T_true[:3, 3]))
                 pnp_ok.append(bool(est.ok))
@@ -186,7 +203,14 @@ def score(
                 direction_errors.append(_direction_error_deg(T_est[:3, 3], T_true[:3, 3]))
                 T_true = T_est
             T = torch.from_numpy(T_true)
-            bins = depth_bins(lo, hi, planes)
+            if fixed_range is not None and poses in (
+                "truth",
+                "two_view",
+                "posenet_direction",
+                "pnp_true_depth",
+            ):
+                lo, hi = fixed_range  # planes fixed over the scenes' range, not fitted to this frame's truth
+            bins = depth_bins(lo, hi, planes, spacing)
             cost = build_cost_volume(
                 feats[t : t + 1], feats[t - step][None, None], T.float()[None, None], K_feat[None], bins
             )
@@ -201,6 +225,10 @@ def score(
     out = {"features": features, "size": list(size), "step": step, "stride": stride, "feature_size": [w, h]}
     out["poses"] = poses
     out["planes"] = planes
+    out["spacing"] = spacing
+    out["fixed_range"] = list(fixed_range) if fixed_range is not None else None
+    if pnp_sequences is not None and poses.startswith("pnp"):
+        out["pnp_flow_size"] = [int(pnp_sequences[0].images.shape[2]), int(pnp_sequences[0].images.shape[1])]
     out["sweep_span_px_median"] = float(np.median(spans))
     if direction_errors:
         out["direction_error_deg_median"] = float(np.median(direction_errors))
@@ -223,6 +251,21 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--window", type=int, default=7, help="cost aggregation window in feature pixels")
     p.add_argument("--features", nargs="+", choices=list(FEATURES), default=list(FEATURES))
     p.add_argument("--poses-from", metavar="CKPT", help="a student checkpoint: also its PoseNet's poses")
+    p.add_argument("--spacing", choices=["linear", "inverse"], default="linear", help="the planes' spacing")
+    p.add_argument(
+        "--fixed-range",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="planes over this depth range (mm) for the rows in true units, instead of each frame's true "
+        "1-99th percentiles (an oracle's range)",
+    )
+    p.add_argument(
+        "--pnp-size",
+        type=size_argument(lo=32, hi=4096),
+        metavar="WxH",
+        help="the pnp rows take their flow on the same frames rendered at this size (default: the sweep's)",
+    )
     p.add_argument(
         "--pose-modes",
         nargs="+",
@@ -256,6 +299,11 @@ def main(argv: list[str] | None = None) -> dict:
     rows = []
     for size in sizes:
         sequences = held_out_sequences(tuple(size), args.frames, args.sequences)
+        pnp_sequences = (
+            held_out_sequences(tuple(args.pnp_size), args.frames, args.sequences)
+            if args.pnp_size and any(m.startswith("pnp") for m in pose_modes)
+            else None
+        )
         for features in args.features:
             for stride in args.strides:
                 for step in args.steps:
@@ -271,6 +319,9 @@ def main(argv: list[str] | None = None) -> dict:
                             features,
                             student,
                             poses,
+                            pnp_sequences,
+                            args.spacing,
+                            tuple(args.fixed_range) if args.fixed_range else None,
                         )
                         rows.append(row)
                         print(

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from experiments.accuracy_synthetic import predict
+from experiments.common import bootstrap_over_sequences
 from experiments.real_adaptation import SINUS
 from experiments.real_adaptation import run as real_adaptation
 from geometry.synthetic import HELD_OUT_SEEDS, SCENES, TEST_SEEDS, render_sequence
@@ -105,14 +106,6 @@ def platform_summary() -> dict:
         "threads": torch.get_num_threads(),
         "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
     }
-
-
-def bootstrap_over_sequences(values: list[float], weights: list[int], draws: int = 10000) -> list[float]:
-    """95% interval of the frame-weighted mean of per-sequence ``values``, resampling whole sequences."""
-    v, w = np.asarray(values, float), np.asarray(weights, float)
-    idx = np.random.default_rng(0).integers(0, len(v), (draws, len(v)))
-    means = (v[idx] * w[idx]).sum(1) / w[idx].sum(1)
-    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
 def rendered_accuracy(

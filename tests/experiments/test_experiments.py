@@ -81,6 +81,21 @@ def test_accuracy_synthetic(checkpoints, tmp_path):
     # the single-frame rows are one model scored on each V's frames: V = 1 holds frames 0-3, V = 3 frames 2-3
     assert rows[(1, "teacher")]["all"] != rows[(3, "teacher")]["all"]
     assert "v1_worse_than_v2" not in report["summary"]  # no V = 2 row
+    # per sequence, and an interval over sequences around the frames' mean
+    for r in rows.values():
+        ar = r["all"]["abs_rel"]
+        lo, hi = ar["ci95_sequences"]
+        assert len(ar["per_sequence"]) == 2 and lo - 1e-9 <= ar["mean"] <= hi + 1e-9
+        assert min(ar["per_sequence"]) - 1e-9 <= lo <= hi <= max(ar["per_sequence"]) + 1e-9
+
+
+def test_accuracy_synthetic_on_the_test_seeds(checkpoints, tmp_path):
+    student, _ = checkpoints
+    args = [str(student), "--sequences", "2", "--frames", "3", "--views", "1", "--test-seeds"]
+    report = accuracy_synthetic.main(args + ["--out", str(tmp_path / "acc.json"), "--threads", "1"])
+    assert report["seeds"] == [2000, 2001]
+    with pytest.raises(SystemExit):
+        accuracy_synthetic.main([*args, "--seed-start", "5", "--out", str(tmp_path / "b.json")])
 
 
 def test_accuracy_synthetic_v1_on_v2_frames(checkpoints, tmp_path):
